@@ -48,7 +48,7 @@ class Plane:
     def altitude_at(self, north_m, east_m) -> np.ndarray:
         """Ground altitude (m, up) under the given north/east coordinates."""
         n = self.normal_ned
-        return (self.offset_m + n[0] * np.asarray(north_m) + n[1] * np.asarray(east_m)) / (-n[2])
+        return (n[0] * np.asarray(north_m) + n[1] * np.asarray(east_m) - self.offset_m) / n[2]
 
 
 def camera_pose(p_ned_m: np.ndarray, R_ned_body: np.ndarray, camera: "CameraModel"):
