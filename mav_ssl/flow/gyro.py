@@ -1,0 +1,219 @@
+"""Attitude change between two frame times from body rate samples (gyro).
+
+``R_b0_b1`` is the attitude of the body at ``t1`` expressed in the body at ``t0``
+(``v_b0 = R_b0_b1 @ v_b1``). With body rates ``w`` (rad/s, FRD) the attitude obeys
+``dR/dt = R [w]x``, so each sub-interval multiplies on the right, in time order.
+
+Rates arrive at their own rate and on their own schedule, not at the frame times: the rate at each
+frame time is linearly interpolated between the neighbouring samples, and the rates are taken as
+piecewise linear between samples. Each sub-interval of length ``h`` with end rates ``wa, wb`` is
+integrated with the first two Magnus terms
+
+    theta = h (wa + wb) / 2 + h**2 / 12 * (wa x wb),    R_step = exp([theta]x),
+
+which is exact up to O(h**5) for linearly varying rates (the midpoint rule alone, the first term,
+is O(h**3) per step and is what "midpoint/exponential map" integration means).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import so3_exp
+
+__all__ = ["RotationEstimate", "integrate_rates", "GyroBuffer"]
+
+
+@dataclass(frozen=True, eq=False)
+class RotationEstimate:
+    """Integrated body rotation between two times.
+
+    Attributes
+    ----------
+    R_b0_b1 : (3, 3) float64 rotation body(t0) <- body(t1); identity when invalid.
+    t0_s, t1_s : the interval (s).
+    n_samples : gyro samples strictly inside the interval (plus the interpolated ends).
+    valid : bool; False when the interval is not covered by finite samples.
+    reason : str, empty when valid.
+    """
+
+    R_b0_b1: np.ndarray
+    t0_s: float
+    t1_s: float
+    n_samples: int
+    valid: bool
+    reason: str = ""
+
+    @property
+    def rotvec_rad(self) -> np.ndarray:
+        """(3,) rotation vector of ``R_b0_b1`` (body frame, rad)."""
+        from ..geometry import so3_log
+
+        return so3_log(self.R_b0_b1)
+
+
+def _invalid(t0_s, t1_s, reason: str) -> RotationEstimate:
+    return RotationEstimate(np.eye(3), float(t0_s), float(t1_s), 0, False, reason)
+
+
+def _integrate_sorted(t: np.ndarray, w: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    """Product of Magnus steps over knots [t0, samples in (t0, t1), t1]; t increasing, finite."""
+    i0 = np.searchsorted(t, t0, side="right")
+    i1 = np.searchsorted(t, t1, side="left")
+    # np.interp holds the end values outside [t[0], t[-1]]: the caller limits how far that goes.
+    w0 = np.array([np.interp(t0, t, w[:, k]) for k in range(3)])
+    w1 = np.array([np.interp(t1, t, w[:, k]) for k in range(3)])
+    tk = np.concatenate([[t0], t[i0:i1], [t1]])
+    wk = np.concatenate([w0[None], w[i0:i1], w1[None]], axis=0)
+    h = np.diff(tk)[:, None]
+    wa, wb = wk[:-1], wk[1:]
+    theta = h * (wa + wb) / 2.0 + (h**2 / 12.0) * np.cross(wa, wb)
+    steps = so3_exp(theta)  # (S, 3, 3), batched Rodrigues
+    R = steps[0]
+    for Rk in steps[1:]:  # one 3x3 product per gyro sample in the interval, not per pixel
+        R = R @ Rk
+    return R
+
+
+def integrate_rates(
+    t_s: np.ndarray,
+    rates_rad_s: np.ndarray,
+    t0_s: float,
+    t1_s: float,
+    *,
+    max_extrapolation_s: float = 0.01,
+) -> RotationEstimate:
+    """Rotation of the body between ``t0_s`` and ``t1_s`` from gyro samples.
+
+    Parameters
+    ----------
+    t_s : (M,) float64 sample times (s), strictly increasing.
+    rates_rad_s : (M, 3) float64 body rates (rad/s, FRD: roll, pitch, yaw rate).
+    t0_s, t1_s : interval (s), ``t0_s <= t1_s``, on the same clock as ``t_s``.
+    max_extrapolation_s : how far the interval may reach beyond the first/last sample; there the
+        end rate is held constant. Further than this → invalid (the rates are not known).
+
+    Returns
+    -------
+    RotationEstimate with ``R_b0_b1`` (``v_b0 = R_b0_b1 @ v_b1``); ``valid=False`` with a reason
+    when the samples do not cover the interval, contain NaN/inf, or their times do not increase.
+
+    Raises
+    ------
+    ValueError for arrays of the wrong shape (a programming error, not a data problem).
+    """
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    w = np.asarray(rates_rad_s, dtype=np.float64)
+    if w.ndim != 2 or w.shape != (len(t), 3):
+        raise ValueError(f"rates_rad_s must have shape ({len(t)}, 3) to match t_s, got {w.shape}")
+    if not max_extrapolation_s >= 0:
+        raise ValueError(f"max_extrapolation_s must be >= 0, got {max_extrapolation_s}")
+    t0, t1 = float(t0_s), float(t1_s)
+    if not (np.isfinite(t0) and np.isfinite(t1)):
+        return _invalid(t0, t1, f"non-finite interval [{t0}, {t1}]")
+    if t1 < t0:
+        return _invalid(t0, t1, f"interval runs backwards: t1_s={t1} < t0_s={t0}")
+    if len(t) == 0:
+        return _invalid(t0, t1, "no gyro samples")
+    if not np.all(np.isfinite(t)):
+        return _invalid(t0, t1, "non-finite gyro sample times")
+    if np.any(np.diff(t) <= 0):
+        return _invalid(t0, t1, "gyro sample times do not increase")
+    # Only the samples that shape the interval matter (the neighbours of its ends included): a bad
+    # rate sample elsewhere in the buffer does not invalidate this interval.
+    lo = max(np.searchsorted(t, t0, side="right") - 1, 0)
+    hi = min(np.searchsorted(t, t1, side="left") + 1, len(t))
+    t, w = t[lo:hi], w[lo:hi]
+    if not np.all(np.isfinite(w)):
+        return _invalid(t0, t1, "non-finite gyro rates in the interval")
+    if t0 < t[0] - max_extrapolation_s or t1 > t[-1] + max_extrapolation_s:
+        return _invalid(
+            t0, t1,
+            f"gyro samples [{t[0]:.4f}, {t[-1]:.4f}] s do not cover [{t0:.4f}, {t1:.4f}] s "
+            f"(margin {max_extrapolation_s:g} s)")
+    if t1 == t0:
+        return RotationEstimate(np.eye(3), t0, t1, 0, True, "")
+    n_inside = int(np.count_nonzero((t > t0) & (t < t1)))
+    return RotationEstimate(_integrate_sorted(t, w, t0, t1), t0, t1, n_inside + 2, True, "")
+
+
+class GyroBuffer:
+    """The recent gyro samples, as they arrive one by one, for :func:`integrate_rates`.
+
+    Samples with NaN/inf values or with a time not after the newest sample are not stored; they
+    are counted in :attr:`rejected` (by reason) instead of raising, since they are telemetry data.
+
+    Parameters
+    ----------
+    max_age_s : samples older than the newest minus this are dropped.
+    max_extrapolation_s : passed to :func:`integrate_rates`; also the reach of :meth:`rates_at`.
+    """
+
+    def __init__(self, max_age_s: float = 2.0, max_extrapolation_s: float = 0.01):
+        if not (np.isfinite(max_age_s) and max_age_s > 0):
+            raise ValueError(f"max_age_s must be finite and > 0, got {max_age_s}")
+        if not (np.isfinite(max_extrapolation_s) and max_extrapolation_s >= 0):
+            raise ValueError(f"max_extrapolation_s must be finite and >= 0, got {max_extrapolation_s}")
+        self.max_age_s = float(max_age_s)
+        self.max_extrapolation_s = float(max_extrapolation_s)
+        self._t = np.empty(256)
+        self._w = np.empty((256, 3))
+        self._n = 0
+        self.rejected: dict[str, int] = {"non-finite": 0, "time not increasing": 0}
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """(M,) stored sample times (a view; do not modify)."""
+        return self._t[: self._n]
+
+    @property
+    def rates_rad_s(self) -> np.ndarray:
+        """(M, 3) stored body rates (a view; do not modify)."""
+        return self._w[: self._n]
+
+    def clear(self) -> None:
+        self._n = 0
+
+    def add(self, t_s: float, rates_rad_s) -> bool:
+        """Store one sample; returns False (and counts why) when it is rejected."""
+        t = float(t_s)
+        w = np.asarray(rates_rad_s, dtype=np.float64).reshape(3)
+        if not (np.isfinite(t) and np.all(np.isfinite(w))):
+            self.rejected["non-finite"] += 1
+            return False
+        if self._n and t <= self._t[self._n - 1]:
+            self.rejected["time not increasing"] += 1
+            return False
+        if self._n == len(self._t):
+            self._make_room(t)
+        self._t[self._n] = t
+        self._w[self._n] = w
+        self._n += 1
+        return True
+
+    def _make_room(self, t_new: float) -> None:
+        keep = np.searchsorted(self._t[: self._n], t_new - self.max_age_s, side="left")
+        m = self._n - keep
+        if m > 0.75 * len(self._t):  # still nearly full: grow (amortised O(1) per sample)
+            t2, w2 = np.empty(2 * len(self._t)), np.empty((2 * len(self._t), 3))
+        else:
+            t2, w2 = self._t, self._w
+        t2[:m] = self._t[keep : self._n]
+        w2[:m] = self._w[keep : self._n]
+        self._t, self._w, self._n = t2, w2, m
+
+    def rates_at(self, t_s: float) -> np.ndarray:
+        """(3,) body rates linearly interpolated at ``t_s``; NaN outside the buffer (± margin)."""
+        t = self.t_s
+        if not len(t) or not (t[0] - self.max_extrapolation_s <= t_s <= t[-1] + self.max_extrapolation_s):
+            return np.full(3, np.nan)
+        w = self.rates_rad_s
+        return np.array([np.interp(t_s, t, w[:, k]) for k in range(3)])
+
+    def integrate(self, t0_s: float, t1_s: float) -> RotationEstimate:
+        """Rotation ``R_b0_b1`` between two (frame) times; see :func:`integrate_rates`."""
+        return integrate_rates(self.t_s, self.rates_rad_s, t0_s, t1_s, max_extrapolation_s=self.max_extrapolation_s)
