@@ -1,0 +1,531 @@
+"""Ray-cast renderer of a scenario: a true perspective view from any 6-DoF camera pose.
+
+Every pixel's ray (from :meth:`CameraModel.pixel_grid_rays`, so lens distortion is honoured) is
+intersected with the ground plane and with each obstacle that can be on screen; the nearest hit wins
+(a z-buffer by ray parameter). Obstacles are solid 3-D volumes, so moving the camera produces the
+parallax that the optical-flow roughness cue measures. Surfaces are textured with mip-mapped real
+photographs (see :mod:`mav_ssl.sim.textures`) and Lambert-shaded by the sun.
+
+Besides the image the renderer returns per-pixel ground truth (depth, obstacle id, height above
+ground, hit point). The vision loop never reads it; tests and evaluations do.
+
+All per-pixel work is vectorised numpy/OpenCV, in float32 where the precision allows it
+(coordinates are taken relative to the camera or the obstacle before they become float32).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import CameraModel, Plane, camera_pose
+from .scenario import Box, Cylinder, Scenario
+from .textures import MipTexture, build_mip, load_texture_image, sample_mip
+
+__all__ = ["RenderResult", "Renderer", "raycast", "ID_GROUND", "ID_NOTHING"]
+
+#: ``obstacle_id`` of pixels showing the ground (or a ground patch).
+ID_GROUND = -1
+#: ``obstacle_id`` of pixels whose ray hit nothing (sky, beyond the horizon).
+ID_NOTHING = -2
+
+# Part codes stored per pixel during the z-buffer pass.
+_P_SIDE_NX, _P_SIDE_PX, _P_SIDE_NY, _P_SIDE_PY, _P_TOP, _P_BOTTOM, _P_CYL_SIDE = range(7)
+#: Ray parameters below this are "at the origin" (self-hits of a rangefinder on its own surface).
+_T_MIN = 1e-4
+#: How far a standing obstacle reaches below the ground at its lowest footprint corner, so that on
+#: sloped ground no gap shows between the obstacle and the ground.
+_SINK_M = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class RenderResult:
+    """One rendered frame and its ground truth.
+
+    Attributes
+    ----------
+    image : (H, W, 3) uint8 BGR.
+    depth_m : (H, W) float32, z along the optical axis of the hit point (m); ``inf`` where nothing was hit.
+    obstacle_id : (H, W) int16; ``-1`` ground or patch, ``-2`` nothing hit, ``i >= 0`` index into
+        ``scenario.obstacles``.
+    height_above_ground_m : (H, W) float32, altitude of the hit point minus the ground altitude at
+        its north/east (0 on the ground); NaN where nothing was hit.
+    points_ned : (H, W, 3) float32 hit points in local NED (m); NaN where nothing was hit.
+    """
+
+    image: np.ndarray
+    depth_m: np.ndarray
+    obstacle_id: np.ndarray
+    height_above_ground_m: np.ndarray
+    points_ned: np.ndarray
+
+    @cached_property
+    def gray(self) -> np.ndarray:
+        """(H, W) uint8 grey image (OpenCV's BGR→grey weights)."""
+        return cv2.cvtColor(self.image, cv2.COLOR_BGR2GRAY)
+
+    @property
+    def obstacle_fraction(self) -> float:
+        """Fraction of the pixels that show an obstacle."""
+        return float(np.count_nonzero(self.obstacle_id >= 0)) / self.obstacle_id.size
+
+
+# -- geometry of the solids ---------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class _Solid:
+    """An obstacle resolved against the ground: world altitudes instead of heights above ground."""
+
+    index: int
+    kind: str  # "box" | "cylinder"
+    north_m: float
+    east_m: float
+    cos_yaw: float
+    sin_yaw: float
+    half_x_m: float  # box half sizes; for a cylinder both are the radius
+    half_y_m: float
+    radius_m: float
+    top_alt_m: float
+    bottom_alt_m: float
+    texture: Path
+    scale_m_px: float
+    tint_bgr: np.ndarray
+    corners_ned: np.ndarray  # (8, 3) corners of a bounding box, for screen culling
+
+
+def _solids(scenario: Scenario) -> tuple[_Solid, ...]:
+    plane = scenario.ground_plane
+    out = []
+    for i, ob in enumerate(scenario.obstacles):
+        if isinstance(ob, Box):
+            c, s = np.cos(np.radians(ob.yaw_deg)), np.sin(np.radians(ob.yaw_deg))
+            hx, hy, r = ob.size_m[0] / 2.0, ob.size_m[1] / 2.0, 0.0
+            kind = "box"
+        elif isinstance(ob, Cylinder):
+            c, s, hx, hy, r = 1.0, 0.0, ob.radius_m, ob.radius_m, ob.radius_m
+            kind = "cylinder"
+        else:  # pragma: no cover - the scenario parser only builds the two kinds
+            raise TypeError(f"unknown obstacle type {type(ob).__name__}")
+        # Footprint corners in NED (box frame x = (cos, sin), y = (-sin, cos) in north/east).
+        lx = np.array([-hx, hx, hx, -hx])
+        ly = np.array([-hy, -hy, hy, hy])
+        cn = ob.north_m + c * lx - s * ly
+        ce = ob.east_m + s * lx + c * ly
+        g_centre = float(plane.altitude_at(ob.north_m, ob.east_m))
+        top = g_centre + ob.height_m
+        if ob.base_m > 0:
+            bottom = g_centre + ob.base_m
+        else:
+            bottom = float(np.min(plane.altitude_at(cn, ce))) - _SINK_M
+        corners = np.array(
+            [[n, e, -alt] for alt in (top, bottom) for n, e in zip(cn, ce)], dtype=np.float64
+        )
+        out.append(
+            _Solid(i, kind, ob.north_m, ob.east_m, float(c), float(s), hx, hy, r, top, bottom,
+                   ob.texture, ob.scale_m_px, np.asarray(ob.tint_bgr, np.float32), corners)
+        )
+    return tuple(out)
+
+
+def _safe(d):
+    """Direction components with exact zeros nudged, so slab divisions give huge, not NaN, values."""
+    return np.where(np.abs(d) < 1e-12, np.asarray(1e-12, dtype=d.dtype), d)
+
+
+def _intersect_box(sol: _Solid, oN, oE, oD, dN, dE, dD):
+    """Ray–box slab test in the box's yawed frame.
+
+    ``o*`` are origin components (scalars or arrays, NED, m), ``d*`` direction arrays. Returns the
+    ray parameter ``t`` of the entry point (``inf`` on a miss or from inside) and the part code.
+    """
+    c, s = sol.cos_yaw, sol.sin_yaw
+    rn, re = oN - sol.north_m, oE - sol.east_m
+    ox, oy, oz = c * rn + s * re, -s * rn + c * re, -oD  # z = altitude (up)
+    dx, dy, dz = _safe(c * dN + s * dE), _safe(-s * dN + c * dE), _safe(-dD)
+    ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / dz
+    tx1, tx2 = (-sol.half_x_m - ox) * ix, (sol.half_x_m - ox) * ix
+    ty1, ty2 = (-sol.half_y_m - oy) * iy, (sol.half_y_m - oy) * iy
+    tz1, tz2 = (sol.bottom_alt_m - oz) * iz, (sol.top_alt_m - oz) * iz
+    txn, tyn, tzn = np.minimum(tx1, tx2), np.minimum(ty1, ty2), np.minimum(tz1, tz2)
+    tfar = np.minimum(np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2)), np.maximum(tz1, tz2))
+    tnear = np.maximum(np.maximum(txn, tyn), tzn)
+    hit = (tnear <= tfar) & (tnear > _T_MIN)
+    # Entry face: the slab whose near plane is the last one crossed; which side from the ray sign.
+    part = np.where(
+        tnear == tzn,
+        np.where(dz < 0, _P_TOP, _P_BOTTOM),
+        np.where(tnear == txn, np.where(dx > 0, _P_SIDE_NX, _P_SIDE_PX), np.where(dy > 0, _P_SIDE_NY, _P_SIDE_PY)),
+    ).astype(np.int8)
+    return np.where(hit, tnear, np.inf), part
+
+
+def _intersect_cylinder(sol: _Solid, oN, oE, oD, dN, dE, dD):
+    """Ray–cylinder (side and end disks). Same conventions as :func:`_intersect_box`."""
+    ox, oy, oz = oN - sol.north_m, oE - sol.east_m, -oD
+    dx, dy, dz = dN, dE, -dD
+    r2 = sol.radius_m**2
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy  # half of the usual b
+    cc = ox * ox + oy * oy - r2
+    disc = b * b - a * cc
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+        alt = oz + t_side * dz
+        side_ok = (disc >= 0) & (a > 1e-12) & (t_side > _T_MIN) & (alt <= sol.top_alt_m) & (alt >= sol.bottom_alt_m)
+        t_side = np.where(side_ok, t_side, np.inf)
+        dz_s = _safe(dz)
+        t_top = (sol.top_alt_m - oz) / dz_s
+        t_bot = (sol.bottom_alt_m - oz) / dz_s
+    top_ok = (oz >= sol.top_alt_m) & (dz < 0) & (t_top > _T_MIN)
+    top_ok &= (ox + t_top * dx) ** 2 + (oy + t_top * dy) ** 2 <= r2
+    bot_ok = (oz <= sol.bottom_alt_m) & (dz > 0) & (t_bot > _T_MIN)
+    bot_ok &= (ox + t_bot * dx) ** 2 + (oy + t_bot * dy) ** 2 <= r2
+    t_cap = np.where(top_ok, t_top, np.where(bot_ok, t_bot, np.inf))
+    cap_part = np.where(top_ok, _P_TOP, _P_BOTTOM)
+    use_cap = t_cap < t_side
+    t = np.where(use_cap, t_cap, t_side)
+    part = np.where(use_cap, cap_part, _P_CYL_SIDE).astype(np.int8)
+    return t, part
+
+
+def _intersect(sol: _Solid, *args):
+    return (_intersect_box if sol.kind == "box" else _intersect_cylinder)(sol, *args)
+
+
+def _intersect_ground(plane: Plane, oN, oE, oD, dN, dE, dD):
+    """Ray parameter of the ground hit; only from above the plane, ``inf`` elsewhere."""
+    n = plane.normal_ned
+    h = n[0] * oN + n[1] * oE + n[2] * oD - plane.offset_m  # > 0 above the ground
+    nd = n[0] * dN + n[1] * dE + n[2] * dD
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -h / nd
+    return np.where((nd < -1e-12) & (h > 0) & (t > _T_MIN), t, np.inf)
+
+
+def raycast(scenario: Scenario, origins_ned: np.ndarray, dirs_ned: np.ndarray):
+    """Cast rays into a scenario (e.g. a rangefinder).
+
+    Parameters
+    ----------
+    scenario : the world.
+    origins_ned : (N, 3) or (3,) ray origins, NED, m.
+    dirs_ned : (N, 3) ray directions, NED (any non-zero length; normalised here).
+
+    Returns
+    -------
+    range_m : (N,) float64 distance along the unit direction to the first hit; ``inf`` if none.
+    obstacle_id : (N,) int16; -1 ground, -2 nothing hit, i >= 0 obstacle index.
+    """
+    d = np.asarray(dirs_ned, dtype=np.float64).reshape(-1, 3)
+    o = np.broadcast_to(np.asarray(origins_ned, dtype=np.float64), d.shape)
+    norm = np.linalg.norm(d, axis=1)
+    if not (np.all(np.isfinite(norm)) and np.all(norm > 0) and np.all(np.isfinite(o))):
+        raise ValueError("raycast: origins must be finite and directions finite and non-zero")
+    d = d / norm[:, None]
+    args = (o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2])
+    best = _intersect_ground(scenario.ground_plane, *args)
+    ids = np.where(np.isfinite(best), ID_GROUND, ID_NOTHING).astype(np.int16)
+    for sol in _solids(scenario):
+        t, _ = _intersect(sol, *args)
+        closer = t < best
+        best = np.where(closer, t, best)
+        ids[closer] = sol.index
+    return best, ids
+
+
+# -- the renderer ---------------------------------------------------------------------------------
+class Renderer:
+    """Renders a scenario through a camera model.
+
+    Parameters
+    ----------
+    scenario : the world.
+    camera : intrinsics, distortion and image size (its mounting is used by :meth:`render_pose`).
+    rng : seed or ``numpy.random.Generator`` for the sensor noise.
+
+    Textures are loaded (and their pyramids built) once, here, and kept per file path.
+    """
+
+    def __init__(self, scenario: Scenario, camera: CameraModel, rng=None):
+        self.scenario = scenario
+        self.camera = camera
+        self._rng = np.random.default_rng(rng)
+        rays = camera.pixel_grid_rays()  # (H, W, 3), z = 1
+        self._rx = np.ascontiguousarray(rays[..., 0], dtype=np.float32)
+        self._ry = np.ascontiguousarray(rays[..., 1], dtype=np.float32)
+        self._ray_norm = np.sqrt(self._rx**2 + self._ry**2 + 1.0).astype(np.float32)
+        # Per column/row extent of the pixels' (undistorted) normalised coordinates, for culling.
+        self._col_xmin, self._col_xmax = rays[..., 0].min(0), rays[..., 0].max(0)
+        self._row_ymin, self._row_ymax = rays[..., 1].min(1), rays[..., 1].max(1)
+        # Angular size of a pixel near the axis; the footprint formula below scales it off-axis.
+        self._inv_f = np.float32(2.0 / (camera.fx + camera.fy))
+        self._solids = _solids(scenario)
+        self._corners = (
+            np.stack([s.corners_ned for s in self._solids]) if self._solids else np.zeros((0, 8, 3))
+        )
+        self._textures: dict[Path, MipTexture] = {}
+        for path in [scenario.ground.texture, *[p.texture for p in scenario.patches], *[s.texture for s in self._solids]]:
+            self._texture(path)
+        li = scenario.lighting
+        self._sun = np.asarray(li.sun_ned, dtype=np.float32)
+
+    def _texture(self, path: Path) -> MipTexture:
+        tex = self._textures.get(path)
+        if tex is None:
+            tex = build_mip(load_texture_image(path))
+            self._textures[path] = tex
+        return tex
+
+    # -- public ------------------------------------------------------------------------------
+    def render_pose(self, p_ned: np.ndarray, R_ned_body: np.ndarray, **kw) -> RenderResult:
+        """Render the view of this renderer's camera on a vehicle at ``p_ned`` with attitude ``R_ned_body``."""
+        R_ned_cam, c_ned = camera_pose(p_ned, R_ned_body, self.camera)
+        return self.render(R_ned_cam, c_ned, **kw)
+
+    def render_flight(self, flight, *, noise: bool = True):
+        """Yield ``(t_s, RenderResult)`` for every frame of a :class:`mav_ssl.sim.flight.Flight`."""
+        for i in range(len(flight.t_s)):
+            yield float(flight.t_s[i]), self.render_pose(flight.p_ned[i], flight.R_ned_body[i], noise=noise)
+
+    def render(self, R_ned_cam: np.ndarray, c_ned_m: np.ndarray, *, noise: bool = True) -> RenderResult:
+        """Render the view from a camera at ``c_ned_m`` (NED, m) with attitude ``R_ned_cam``.
+
+        ``noise=False`` leaves out the sensor noise (ground truth is the same either way).
+        """
+        R = np.asarray(R_ned_cam, dtype=np.float64)
+        c = np.asarray(c_ned_m, dtype=np.float64).reshape(-1)
+        if R.shape != (3, 3) or c.shape != (3,) or not (np.all(np.isfinite(R)) and np.all(np.isfinite(c))):
+            raise ValueError(f"render: need a finite 3x3 R_ned_cam and 3-vector c_ned_m, got {R.shape} and {c.shape}")
+        cam = self.camera
+        H, W = cam.height_px, cam.width_px
+        Rf = R.astype(np.float32)
+        # Ray directions in NED; camera rays are (x, y, 1), so the ray parameter t is the z-depth.
+        rx, ry = self._rx, self._ry
+        dN = rx * Rf[0, 0] + ry * Rf[0, 1] + Rf[0, 2]
+        dE = rx * Rf[1, 0] + ry * Rf[1, 1] + Rf[1, 2]
+        dD = rx * Rf[2, 0] + ry * Rf[2, 1] + Rf[2, 2]
+
+        # Ground, with the camera as origin (coordinates relative to the camera keep float32 exact).
+        plane = self.scenario.ground_plane
+        n = plane.normal_ned
+        h_cam = float(n @ c - plane.offset_m)  # camera's distance above the ground plane
+        nd_ground = np.float32(n[0]) * dN + np.float32(n[1]) * dE + np.float32(n[2]) * dD
+        if h_cam > 0:
+            with np.errstate(divide="ignore"):
+                depth = np.float32(-h_cam) / nd_ground
+            depth[nd_ground >= np.float32(-1e-9)] = np.inf
+        else:
+            depth = np.full((H, W), np.inf, np.float32)
+        surf = np.full((H, W), ID_GROUND, np.int16)
+        part = np.zeros((H, W), np.int8)
+
+        # Obstacles: z-buffer over the screen rectangle each can cover.
+        zero = np.float32(0.0)
+        visible = []
+        for sol, sl in self._on_screen(R, c):
+            t, p = _intersect(_relative(sol, c), zero, zero, zero, dN[sl], dE[sl], dD[sl])
+            closer = t < depth[sl]
+            if not closer.any():
+                continue
+            np.copyto(depth[sl], t, where=closer)
+            np.copyto(surf[sl], np.int16(sol.index), where=closer)
+            np.copyto(part[sl], p, where=closer)
+            visible.append((sol, sl))
+
+        hit = depth < np.inf
+        all_hit = bool(hit.all())
+        t0 = depth if all_hit else np.where(hit, depth, zero)
+        if not all_hit:
+            surf[~hit] = ID_NOTHING
+        pN, pE, pD = t0 * dN, t0 * dE, t0 * dD  # hit points relative to the camera
+
+        img = self._shade_ground(depth, t0, nd_ground, pN, pE, c)
+        for sol, sl in visible:
+            self._shade_solid(img, sol, sl, surf, part, depth, pN, pE, pD, dN, dE, dD, c)
+        if not all_hit:
+            img[~hit] = np.asarray(self.scenario.lighting.background_bgr, np.float32)
+        std = self.scenario.lighting.noise_std
+        if noise and std > 0:
+            # Luminance noise, the same on the three channels, so the grey image has exactly noise_std
+            # (and it costs one Gaussian per pixel instead of three).
+            img += (self._rng.standard_normal((H, W), dtype=np.float32) * np.float32(std))[..., None]
+        image = _to_uint8(img)
+
+        # Height above ground = hit altitude − ground altitude at the hit's north/east, evaluated
+        # relative to the camera so that float32 keeps millimetres far from the origin.
+        slope_n, slope_e = -n[0] / n[2], -n[1] / n[2]  # ground altitude rise per m north / east
+        cam_hag = float(-c[2] - plane.altitude_at(c[0], c[1]))
+        hag = np.float32(cam_hag) - pD - np.float32(slope_n) * pN - np.float32(slope_e) * pE
+        points = np.empty((H, W, 3), np.float32)
+        np.add(pN, np.float32(c[0]), out=points[..., 0])
+        np.add(pE, np.float32(c[1]), out=points[..., 1])
+        np.add(pD, np.float32(c[2]), out=points[..., 2])
+        if not all_hit:
+            hag[~hit] = np.nan
+            points[~hit] = np.nan
+        return RenderResult(image=image, depth_m=depth, obstacle_id=surf, height_above_ground_m=hag, points_ned=points)
+
+    # -- internals ---------------------------------------------------------------------------
+    def _on_screen(self, R: np.ndarray, c: np.ndarray):
+        """Obstacles that can be in view, with the pixel rectangle (row slice, column slice) of each.
+
+        The 8 bounding-box corners are projected with the pinhole model into undistorted normalised
+        coordinates (the projection of a convex solid lies in the hull of its corners' projections);
+        the pixel rectangle is then read off the per-row/column extent of the pixels' own undistorted
+        rays, so lens distortion is handled exactly. A corner behind the camera means the whole image.
+        """
+        if not self._solids:
+            return []
+        H, W = self.camera.height_px, self.camera.width_px
+        P = (self._corners - c) @ R  # (n, 8, 3) camera frame
+        z = P[..., 2]
+        front = z > 1e-6
+        any_front, all_front = front.any(1), front.all(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = P[..., 0] / z, P[..., 1] / z
+        margin = 2.0 * float(self._inv_f)  # two pixels
+        xmin, xmax = x.min(1) - margin, x.max(1) + margin
+        ymin, ymax = y.min(1) - margin, y.max(1) + margin
+        overlaps = (xmax >= self._col_xmin[0]) & (xmin <= self._col_xmax[-1])
+        overlaps &= (ymax >= self._row_ymin[0]) & (ymin <= self._row_ymax[-1])
+        whole = (slice(0, H), slice(0, W))
+        out = []
+        for k in np.flatnonzero(any_front):
+            sol = self._solids[k]
+            if not all_front[k]:
+                out.append((sol, whole))
+                continue
+            if not overlaps[k]:
+                continue
+            cols = np.flatnonzero((self._col_xmax >= xmin[k]) & (self._col_xmin <= xmax[k]))
+            rows = np.flatnonzero((self._row_ymax >= ymin[k]) & (self._row_ymin <= ymax[k]))
+            if cols.size and rows.size:
+                out.append((sol, (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))))
+        return out
+
+    def _lod(self, depth, nd_abs, norm, scale_m_px):
+        """log2 of the pixel footprint in texture pixels.
+
+        A pixel spans about ``1/(f·|d|)`` rad across its ray ``d = (x, y, 1)``; at range ``t·|d|`` and
+        incidence cos ``|n·d|/|d|`` on the surface that is ``t·|d| / (f·|n·d|)`` metres along the
+        stretched direction (the larger of the two footprint axes, as GPUs choose it).
+        """
+        fp = depth * norm
+        fp *= np.float32(self._inv_f / scale_m_px)
+        fp /= np.maximum(nd_abs, np.float32(1e-6))
+        np.maximum(fp, np.float32(1e-6), out=fp)
+        return np.log2(fp)
+
+    def _shade(self, normal_dot_sun):
+        li = self.scenario.lighting
+        return np.float32(li.gain) * (
+            np.float32(li.ambient) + np.float32(1.0 - li.ambient) * np.maximum(normal_dot_sun, np.float32(0.0))
+        )
+
+    def _shade_ground(self, depth, t0, nd_ground, pN, pE, c):
+        """Colour of the ground (and its patches) at every pixel, as (H*W, 3) float32.
+
+        The whole frame is textured (no gathers: the ground usually fills most of it); obstacle and
+        background pixels are overwritten afterwards.
+        """
+        sc = self.scenario
+        H, W = depth.shape
+        shade = self._shade(np.float32(sc.ground_plane.normal_ned @ self._sun))
+        # Texture column = east / scale, row = -north / scale. Subtract whole texture periods from
+        # the camera position in float64 first, so float32 coordinates stay small and exact.
+        g = sc.ground
+        tex = self._texture(g.texture)
+        inv = 1.0 / g.scale_m_px
+        pw, ph = tex.periods[0]
+        u_c = (c[1] * inv) % pw
+        v_c = (-c[0] * inv) % ph
+        lod = self._lod(t0, np.abs(nd_ground), self._ray_norm, g.scale_m_px)
+        u = pE * np.float32(inv) + np.float32(u_c)
+        v = pN * np.float32(-inv) + np.float32(v_c)
+        col = sample_mip(tex, u, v, lod)
+        img = np.empty((H, W, 3), np.float32)
+        np.multiply(col, shade * np.asarray(g.tint_bgr, np.float32), out=img)
+        for p in sc.patches:
+            gN = pN + np.float32(c[0])
+            gE = pE + np.float32(c[1])
+            inside = (gN >= p.north_m[0]) & (gN <= p.north_m[1]) & (gE >= p.east_m[0]) & (gE <= p.east_m[1])
+            inside &= depth < np.inf
+            rr, cc = np.nonzero(inside)
+            if rr.size == 0:
+                continue
+            pinv = np.float32(1.0 / p.scale_m_px)
+            lod_p = lod[rr, cc] + np.float32(np.log2(g.scale_m_px / p.scale_m_px))
+            col = sample_mip(self._texture(p.texture), gE[rr, cc] * pinv, -gN[rr, cc] * pinv, lod_p)
+            img[rr, cc] = col * (shade * np.asarray(p.tint_bgr, np.float32))
+        return img
+
+    def _shade_solid(self, img, sol, sl, surf, part, depth, pN, pE, pD, dN, dE, dD, c):
+        rr, cc = np.nonzero(surf[sl] == sol.index)
+        if rr.size == 0:
+            return
+        rr += sl[0].start
+        cc += sl[1].start
+        pt = part[rr, cc]
+        # Hit point relative to the obstacle's footprint centre (N, E) and as altitude (up).
+        hN = pN[rr, cc] + np.float32(c[0] - sol.north_m)
+        hE = pE[rr, cc] + np.float32(c[1] - sol.east_m)
+        alt = -(pD[rr, cc] + np.float32(c[2]))
+        dn, de, dd = dN[rr, cc], dE[rr, cc], dD[rr, cc]
+        inv = np.float32(1.0 / sol.scale_m_px)
+        cs, sn = np.float32(sol.cos_yaw), np.float32(sol.sin_yaw)
+        # Face normals (NED) and texture coordinates per part.
+        nN = np.zeros(rr.size, np.float32)
+        nE = np.zeros(rr.size, np.float32)
+        nD = np.zeros(rr.size, np.float32)
+        u = np.empty(rr.size, np.float32)
+        v = (np.float32(sol.top_alt_m) - alt) * inv  # sides: row = depth below the top
+        cap = (pt == _P_TOP) | (pt == _P_BOTTOM)
+        # Caps use world north/east like the ground, so a roof reads as a map.
+        u[cap] = (hE[cap] + np.float32(sol.east_m)) * inv
+        v[cap] = -(hN[cap] + np.float32(sol.north_m)) * inv
+        nD[pt == _P_TOP] = -1.0
+        nD[pt == _P_BOTTOM] = 1.0
+        if sol.kind == "box":
+            x = cs * hN + sn * hE
+            y = -sn * hN + cs * hE
+            hx, hy = np.float32(sol.half_x_m), np.float32(sol.half_y_m)
+            sx, sy = 2 * hx, 2 * hy
+            # Along-perimeter coordinate, continuous around the corners: -y face, +x, +y, -x.
+            for code, s_along, ax_n, ax_e in (
+                (_P_SIDE_NY, x + hx, sn, -cs),
+                (_P_SIDE_PX, sx + (y + hy), cs, sn),
+                (_P_SIDE_PY, sx + sy + (hx - x), -sn, cs),
+                (_P_SIDE_NX, 2 * sx + sy + (hy - y), -cs, -sn),
+            ):
+                m = pt == code
+                u[m] = s_along[m] * inv
+                nN[m], nE[m] = ax_n, ax_e
+        else:
+            m = pt == _P_CYL_SIDE
+            r = np.float32(sol.radius_m)
+            u[m] = r * np.arctan2(hE[m], hN[m]) * inv
+            nN[m], nE[m] = hN[m] / r, hE[m] / r
+        nd = np.abs(nN * dn + nE * de + nD * dd)
+        lod = self._lod(depth[rr, cc], nd, self._ray_norm[rr, cc], sol.scale_m_px)
+        shade = self._shade(nN * self._sun[0] + nE * self._sun[1] + nD * self._sun[2])
+        col = sample_mip(self._texture(sol.texture), u, v, lod)
+        img[rr, cc] = col * (shade[:, None] * sol.tint_bgr)
+
+
+def _relative(sol: _Solid, c: np.ndarray) -> _Solid:
+    """The solid in coordinates relative to the camera centre ``c`` (so float32 stays precise)."""
+    return _Solid(
+        sol.index, sol.kind, sol.north_m - float(c[0]), sol.east_m - float(c[1]), sol.cos_yaw, sol.sin_yaw,
+        sol.half_x_m, sol.half_y_m, sol.radius_m, sol.top_alt_m + float(c[2]), sol.bottom_alt_m + float(c[2]),
+        sol.texture, sol.scale_m_px, sol.tint_bgr, sol.corners_ned,
+    )
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    """float32 grey levels → uint8, rounded and saturated."""
+    out = np.empty(img.shape, np.uint8)
+    np.clip(np.rint(img), 0, 255, out=img)
+    out[...] = img
+    return out
