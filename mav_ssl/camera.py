@@ -157,7 +157,10 @@ class CameraModel:
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         if not self.has_distortion:
             return (uv - self.K[:2, 2]) / np.array([self.fx, self.fy])
-        return cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+        # OpenCV's default runs a fixed 5 iterations (~5e-4 px error at the corners with k1=-0.25);
+        # iterate to convergence so that undistort ∘ distort is the identity to ~1e-9 px.
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
+        return cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, criteria=crit).reshape(-1, 2)
 
     def normalized_to_pixel(self, xy: np.ndarray, distort: bool = True) -> np.ndarray:
         """Pixels of (N, 2) normalised coordinates; ``distort=False`` gives ideal-pinhole pixels."""
