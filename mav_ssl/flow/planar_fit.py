@@ -47,7 +47,7 @@ hypotheses solved at once (batched ``np.linalg.solve``). A sample whose design m
 singular (Hadamard ratio ``|det A| / Π ||A_j||`` below ``min_sample_conditioning``: collinear or
 repeated corners) is excluded before solving: the rank-deficiency guard. MSAC score
 ``Σ min(r², T²)``, ``r² = ru² + rv²`` in px². Inliers of the best hypothesis (``r <= T``) are
-refit by least squares (rank-checked), the inliers recomputed with the refit parameters and, if
+refit by least squares (rank- and leverage-checked), the inliers recomputed with the refit parameters and, if
 they changed, refit once more.
 
 Paparazzi's C implementation (``linear_flow_fit.c``) has four bugs that the tests pin down:
@@ -151,6 +151,12 @@ def _well_conditioned(phi: np.ndarray, min_ratio: float) -> bool:
     return bool(s[-1] >= min_ratio * s[0])
 
 
+def _max_leverage(phi: np.ndarray) -> float:
+    """Largest diagonal element of the hat matrix Φ(ΦᵀΦ)⁻¹Φᵀ: 1 when a row alone spans a direction."""
+    q, _ = np.linalg.qr(phi / np.linalg.norm(phi, axis=0))
+    return float(np.max(np.sum(q * q, axis=1)))
+
+
 def _lstsq(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares parameters and their unscaled standard errors sqrt(diag((ΦᵀΦ)⁻¹))."""
     p, *_ = np.linalg.lstsq(phi, f, rcond=None)
@@ -220,6 +226,7 @@ def fit_planar_flow(
     n_iterations: int = 100,
     min_corners: int | None = None,
     min_sample_conditioning: float = 1e-4,
+    max_leverage: float = 0.99,
     max_slope_std_rad: float = np.radians(3.0),
     flow_noise_px: float = 0.05,
     rng=None,
@@ -237,6 +244,8 @@ def fit_planar_flow(
     n_iterations : RANSAC hypotheses (minimal samples).
     min_corners : fewer corners → invalid; default 10 (linear), 15 (quadratic).
     min_sample_conditioning : rank-deficiency guard on samples, design refits and the layout.
+    max_leverage : the refit is rank-deficient in effect when one inlier's leverage exceeds this
+        (removing it would leave the model undetermined).
     max_slope_std_rad : slope reported only if its standard error is at most this.
     flow_noise_px : floor of the flow noise used for the slope's standard error (tracker accuracy).
     rng : seed or ``numpy.random.Generator`` for the sampling.
@@ -261,6 +270,8 @@ def fit_planar_flow(
         min_corners = 10 if model == "linear" else 15
     if int(min_corners) != min_corners or min_corners < k:
         raise ValueError(f"min_corners={min_corners!r} should be an integer >= {k} for the {model} model")
+    if not 0 < max_leverage < 1:
+        raise ValueError(f"max_leverage must be in (0, 1), got {max_leverage}")
     if not 0 < min_sample_conditioning < 1:
         raise ValueError(f"min_sample_conditioning must be in (0, 1), got {min_sample_conditioning}")
     if not max_slope_std_rad > 0 or not flow_noise_px >= 0:
@@ -310,10 +321,18 @@ def fit_planar_flow(
     # --- refit on the inliers, re-select the inliers once with the refit parameters ----------
     for round_ in range(2):
         n_in = int(inliers.sum())
-        if n_in < k + 1 or not (_well_conditioned(phi_u[inliers], min_sample_conditioning)
-                                and _well_conditioned(phi_v[inliers], min_sample_conditioning)):
+        if n_in < k + 1:
+            return FlowFit.invalid(f"no consensus: the best of {len(idx)} samples has {n_in} inliers", model, n, dt)
+        if not (_well_conditioned(phi_u[inliers], min_sample_conditioning)
+                and _well_conditioned(phi_v[inliers], min_sample_conditioning)):
             return FlowFit.invalid(
                 f"rank-deficient inlier set: {n_in} inliers do not determine the {model} model", model, n, dt)
+        if max(_max_leverage(phi_u[inliers]), _max_leverage(phi_v[inliers])) > max_leverage:
+            # One corner alone spans a direction of the model (e.g. collinear inliers plus one
+            # outlier that the sample happened to include): that direction is not measured.
+            return FlowFit.invalid(
+                f"rank-deficient inlier set: without its most influential corner the {n_in} inliers "
+                f"do not determine the {model} model", model, n, dt)
         pu, su = _lstsq(phi_u[inliers], fu[inliers])
         pv, sv = _lstsq(phi_v[inliers], fv[inliers])
         # Residuals of ALL corners with the refit parameters (not those of any sample).

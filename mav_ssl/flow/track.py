@@ -254,7 +254,8 @@ class CornerTracker:
         # poorly (the LK window would leave the image).
         self._border_px = max(3, max(self.win_size) // 2)
         self._fast = cv2.FastFeatureDetector_create(int(round(fast_threshold)), True)
-        self.threshold_ = self.fast_threshold
+        self.threshold_ = self.fast_threshold  # current adaptive FAST threshold
+        self.n_raw_ = 0  # raw FAST detections in the last checked frame, before bucketing
         self._last_raw: np.ndarray | None = None
         self._had_bad_frame = False
         self._clear_tracking()
@@ -349,6 +350,7 @@ class CornerTracker:
         target = self.detect_ratio * self.max_corners
         pts = self._detect(gray, self.threshold_)
         n_raw = len(pts)
+        self.n_raw_ = n_raw
         if n_raw < self.min_corners and self.threshold_ > self.min_threshold:
             pts = self._detect(gray, self.min_threshold)
             n_raw_min = len(pts)
