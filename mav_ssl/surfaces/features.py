@@ -1,0 +1,189 @@
+"""Per-pixel appearance features (colour + a Gabor bank) and per-superpixel Gaussians.
+
+The paper (Low & Manzanera 2010, §IV-B) uses RGB and 20 Gabor filters, 5 high frequencies × 4
+orientations 45° apart. Here each filter is a complex Gabor with an isotropic Gaussian envelope
+(σ = 0.56 λ, one octave of bandwidth); its response magnitude (local energy at that frequency and
+orientation) is the texture feature. An isotropic complex Gabor is separable in x and y for every
+orientation, so the bank runs as 1-D filters (cv2.sepFilter2D): ~19 ms at 320×240 on one core, the
+same as a DFT implementation and without its wrap-around at the borders.
+
+Feature units: colour channels are divided by 255; Gabor magnitudes m (grey levels) become
+``log1p(m / 8)`` because texture energies are heavy-tailed and a Gaussian fits their log better.
+Both end up with within-region spreads of ~0.02–0.3, so one isotropic regulariser suits all.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["GaborBank", "pixel_features", "region_means", "region_gaussians", "N_COLOUR"]
+
+N_COLOUR = 3
+
+
+@dataclass(frozen=True, eq=False)
+class GaborBank:
+    """A bank of complex Gabor filters, stored as separable 1-D kernels.
+
+    Parameters
+    ----------
+    wavelengths_px : wavelengths λ of the carrier (pixels); the paper's "5 high frequencies".
+    orientations_deg : carrier directions (degrees from the image x axis).
+    sigma_per_wavelength : envelope σ as a fraction of λ.
+    half_res_from_px : wavelengths at least this long are filtered on the image halved by
+        ``cv2.pyrDown`` (with λ/2) and their magnitudes upsampled bilinearly: their energy varies
+        slowly, and it halves the bank's cost.
+    """
+
+    wavelengths_px: tuple = (2.5, 3.5, 5.0, 7.0, 10.0)
+    orientations_deg: tuple = (0.0, 45.0, 90.0, 135.0)
+    sigma_per_wavelength: float = 0.56
+    half_res_from_px: float = 6.0
+
+    def __post_init__(self):
+        if len(self.wavelengths_px) == 0 or min(self.wavelengths_px) < 2.0:
+            raise ValueError(f"wavelengths_px must be non-empty and >= 2 px (Nyquist), got {self.wavelengths_px}")
+        if len(self.orientations_deg) == 0:
+            raise ValueError("orientations_deg must be non-empty")
+
+    @property
+    def n_filters(self) -> int:
+        return len(self.wavelengths_px) * len(self.orientations_deg)
+
+    def kernels_1d(self, wavelength_px: float, orientation_deg: float):
+        """(cx, sx, cy, sy, env): cos/sin carrier × envelope along x and y, and the bare envelope (float32)."""
+        s = self.sigma_per_wavelength * wavelength_px
+        r = int(np.ceil(2.5 * s))
+        x = np.arange(-r, r + 1, dtype=np.float64)
+        env = np.exp(-(x**2) / (2 * s * s))
+        env /= env.sum()  # unit DC gain per axis: magnitudes are in grey levels of carrier amplitude
+        th = np.radians(orientation_deg)
+        kx = 2 * np.pi * np.cos(th) / wavelength_px
+        ky = 2 * np.pi * np.sin(th) / wavelength_px
+        f = lambda a: a.astype(np.float32)  # noqa: E731
+        return f(env * np.cos(kx * x)), f(env * np.sin(kx * x)), f(env * np.cos(ky * x)), f(env * np.sin(ky * x)), f(env)
+
+    def _magnitude(self, g: np.ndarray, lam: float, th: float) -> np.ndarray:
+        """(H, W) float32 magnitude of one complex Gabor response of the float32 image ``g``."""
+        one = np.ones(1, np.float32)
+        border = cv2.BORDER_REFLECT101
+        cx, sx, cy, sy, env = self.kernels_1d(lam, th)
+        # separable complex filter (cx + i sx)(x) · (cy + i sy)(y); sepFilter2D takes (kernelX, kernelY)
+        if np.abs(sy).max() < 1e-6:  # carrier along x only: the y kernel is the bare envelope
+            re = cv2.sepFilter2D(g, -1, cx, cy, borderType=border)
+            im = cv2.sepFilter2D(g, -1, sx, cy, borderType=border)
+        elif np.abs(sx).max() < 1e-6:  # carrier along y only
+            re = cv2.sepFilter2D(g, -1, cx, cy, borderType=border)
+            im = cv2.sepFilter2D(g, -1, cx, sy, borderType=border)
+        else:
+            a = cv2.sepFilter2D(g, -1, cx, one, borderType=border)
+            b = cv2.sepFilter2D(g, -1, sx, one, borderType=border)
+            re = cv2.sepFilter2D(a, -1, one, cy, borderType=border) - cv2.sepFilter2D(b, -1, one, sy, borderType=border)
+            im = cv2.sepFilter2D(a, -1, one, sy, borderType=border) + cv2.sepFilter2D(b, -1, one, cy, borderType=border)
+        return cv2.magnitude(re, im)
+
+    def magnitudes(self, gray: np.ndarray) -> np.ndarray:
+        """(H, W, n_filters) float32 response magnitudes (grey levels) of an (H, W) image.
+
+        Filter order: wavelength-major, orientation-minor.
+        """
+        g = np.asarray(gray, dtype=np.float32)
+        if g.ndim != 2:
+            raise ValueError(f"gray must be HxW, got shape {g.shape}")
+        H, W = g.shape
+        out = np.empty((H, W, self.n_filters), np.float32)
+        half = cv2.pyrDown(g) if min(H, W) >= 16 else None
+        k = 0
+        for lam in self.wavelengths_px:
+            use_half = half is not None and lam >= self.half_res_from_px
+            for th in self.orientations_deg:
+                if use_half:
+                    mag = self._magnitude(half, lam / 2.0, th)
+                    out[..., k] = cv2.resize(mag, (W, H), interpolation=cv2.INTER_LINEAR)
+                else:
+                    out[..., k] = self._magnitude(g, lam, th)
+                k += 1
+        return out
+
+
+def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.ndarray:
+    """(H, W, 3 + n_filters) float32 features: B, G, R / 255 then log1p(Gabor magnitude / 8).
+
+    Parameters
+    ----------
+    image_bgr : (H, W, 3) uint8 BGR image.
+    bank : the Gabor bank (default: the paper's 5 × 4).
+    """
+    img = np.asarray(image_bgr)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
+    bank = bank or GaborBank()
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    mag = bank.magnitudes(gray)
+    feats = np.empty(img.shape[:2] + (N_COLOUR + bank.n_filters,), np.float32)
+    feats[..., :N_COLOUR] = img.astype(np.float32) * (1.0 / 255.0)
+    # cv2.log is vectorised; numpy's float32 log1p costs ~16 ms here
+    feats[..., N_COLOUR:] = cv2.log(mag * 0.125 + 1.0)
+    return feats
+
+
+def _sum_by_label(labels_flat: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:
+    """(n, d) float64 per-label column sums of (N, d) X (one sparse product, in X's precision)."""
+    import scipy.sparse as sp
+
+    N = labels_flat.size
+    S = sp.csr_array((np.ones(N, X.dtype), (labels_flat, np.arange(N))), shape=(n, N))
+    return np.asarray(S @ X, dtype=np.float64)
+
+
+def region_means(features: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-region pixel counts (n,) int64 and feature means (n, d) float64.
+
+    Parameters
+    ----------
+    features : (H, W, d) per-pixel features.
+    labels : (H, W) int region labels 0 .. n-1.
+    """
+    F = np.asarray(features).reshape(-1, features.shape[-1])
+    lab = np.asarray(labels).ravel()
+    if lab.size != F.shape[0]:
+        raise ValueError(f"labels have {lab.size} pixels, features {F.shape[0]}")
+    counts = np.bincount(lab, minlength=n).astype(np.int64)
+    sums = _sum_by_label(lab, np.ascontiguousarray(F, dtype=np.float32), n)
+    return counts, sums / np.maximum(counts, 1)[:, None]
+
+
+def region_gaussians(features: np.ndarray, labels: np.ndarray, n: int, mask: np.ndarray | None = None):
+    """Per-region Gaussian statistics (count, mean, ML covariance) of the features.
+
+    Parameters
+    ----------
+    features : (H, W, d) per-pixel features.
+    labels : (H, W) int region labels 0 .. n-1.
+    mask : optional (H, W) bool, pixels to use (e.g. to leave out pixels of uncertain label).
+
+    Returns
+    -------
+    (count (n,) int64, mean (n, d) float64, cov (n, d, d) float64); regions with no pixel have
+    count 0, mean 0 and covariance 0. Covariances are the unregularised ML (÷ count) estimates, so
+    that merging by pooled moments is exact (see ``gaussians.merge``).
+    """
+    d = features.shape[-1]
+    F = np.asarray(features).reshape(-1, d).astype(np.float64)
+    lab = np.asarray(labels).ravel().astype(np.int64)
+    if mask is not None:
+        m = np.asarray(mask).ravel().astype(bool)
+        F, lab = F[m], lab[m]
+    counts = np.bincount(lab, minlength=n).astype(np.int64)
+    sums = _sum_by_label(lab, F, n)
+    mean = sums / np.maximum(counts, 1)[:, None]
+    # second moments column by column: d sparse products of (N, d), no (N, d, d) array
+    cov = np.empty((n, d, d))
+    for k in range(d):
+        cov[:, k, :] = _sum_by_label(lab, F * F[:, k : k + 1], n)
+    cov /= np.maximum(counts, 1)[:, None, None]
+    cov -= mean[:, :, None] * mean[:, None, :]
+    cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+    return counts, mean, cov

@@ -1,0 +1,268 @@
+"""The traversable-surface classifier: superpixels → features → world model → MRF → ground map.
+
+One frame (``SurfaceClassifier.classify``):
+
+1. EGBIS superpixels and their region graph (:mod:`.superpixels`);
+2. colour + Gabor features, per-superpixel means (:mod:`.features`);
+3. nearest world-model Gaussian: λ_i, π_i (:mod:`.world_model`);
+4. MRF field ``h_i = π_i λ_i + κ z_i`` (z_i: the motion evidence of :mod:`.motion`, when given)
+   and edge weights ``w_ij = β exp(-c u_ij)``, u_ij the mean Sobel magnitude (grey levels/px) on
+   the shared boundary (paper eqs. 4–8); minimised exactly by graph cut (default) or by the
+   paper's annealed Gibbs sampler (:mod:`.mrf`);
+5. the per-pixel ground map and a ground probability: for region i, the MRF's conditional
+   ``P(y_i = +1 | neighbours at the minimum) = 1 / (1 + exp(-2 f_i / T_p))`` with ``f_i`` the local
+   field at the minimiser; the MRF's own belief, cheap, and 0.5 where the evidence balances.
+
+``self_supervise`` is the update phase the paper left as future work: superpixels whose motion
+evidence is confident (``|z_i| >= z_min``), and whose label the motion-aware MRF agrees with, are
+added to the world model with that label (incremental D-Fusion).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .features import GaborBank, pixel_features, region_gaussians, region_means
+from .gaussians import GaussianSet
+from .mrf import MRFProblem, energy, gibbs_anneal, local_field, solve_graphcut
+from .motion import MotionCue
+from .superpixels import RegionGraph, Superpixels, region_graph, segment
+from .world_model import GROUND, OBSTACLE, WorldModel
+
+__all__ = ["SurfaceParams", "RegionFrame", "SurfaceMap", "SurfaceClassifier", "describe", "sobel_magnitude", "labelled_gaussians"]
+
+
+@dataclass(frozen=True)
+class SurfaceParams:
+    """Parameters of the classifier (units in brackets).
+
+    seg_scale, seg_sigma, seg_min_size_px, seg_downsample : EGBIS (see ``superpixels.segment``).
+    beta : weight of the smoothness term (energy units per edge).
+    edge_c : c of ω = exp(-c u) [1 / (grey levels / px)].
+    kappa : weight of the motion evidence in the field (energy units).
+    confidence_cap : π_i is clipped to this (energy units): one very distant Gaussian must not
+        make a superpixel immune to its neighbours.
+    prob_temperature : T_p of the ground probability.
+    """
+
+    seg_scale: float = 100.0
+    seg_sigma: float = 0.5
+    seg_min_size_px: int = 40
+    seg_downsample: int = 2
+    beta: float = 1.0
+    edge_c: float = 0.1
+    kappa: float = 4.0
+    confidence_cap: float = 20.0
+    prob_temperature: float = 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class RegionFrame:
+    """Everything about one image that does not depend on the world model.
+
+    Attributes
+    ----------
+    superpixels : the segmentation.
+    graph : its region adjacency graph.
+    features : (H, W, d) float32 pixel features.
+    counts : (n,) int64 region sizes; means : (n, d) float64 region feature means.
+    edge_strength : (m,) float64 u_ij, mean Sobel magnitude on each shared boundary (grey levels/px).
+    """
+
+    superpixels: Superpixels
+    graph: RegionGraph
+    features: np.ndarray
+    counts: np.ndarray
+    means: np.ndarray
+    edge_strength: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceMap:
+    """Ground/obstacle classification of one frame.
+
+    Attributes
+    ----------
+    ground_mask : (H, W) bool, pixels classified as ground.
+    p_ground : (H, W) float32 in [0, 1], ground probability (see the module notes).
+    region_label : (n,) int8, y_i ∈ {-1, +1} (MRF result; λ_i when ``mrf=False``).
+    initial_label : (n,) int8, λ_i; confidence : (n,) float64, π_i.
+    motion_evidence : (n,) float64 z_i, or None if no motion cue was used.
+    energy : MRF energy of region_label (NaN when ``mrf=False``).
+    timings_s : seconds per stage.
+    frame : the RegionFrame it was computed from.
+    valid : bool; reason : str.
+    """
+
+    ground_mask: np.ndarray
+    p_ground: np.ndarray
+    region_label: np.ndarray
+    initial_label: np.ndarray
+    confidence: np.ndarray
+    motion_evidence: np.ndarray | None
+    energy: float
+    timings_s: dict = field(default_factory=dict)
+    frame: RegionFrame | None = None
+    valid: bool = True
+    reason: str = ""
+
+
+def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
+    """(H, W) float32 gradient magnitude (grey levels per pixel): 3×3 Sobel ÷ 8."""
+    g = np.asarray(gray, dtype=np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    return cv2.magnitude(gx, gy) * 0.125
+
+
+def describe(image_bgr: np.ndarray, params: SurfaceParams | None = None, bank: GaborBank | None = None) -> RegionFrame:
+    """Superpixels, region graph, features, region means and edge strengths of one BGR image."""
+    p = params or SurfaceParams()
+    img = np.asarray(image_bgr)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
+    sp = segment(img, scale=p.seg_scale, sigma=p.seg_sigma, min_size_px=p.seg_min_size_px, downsample=p.seg_downsample)
+    graph = region_graph(sp.labels)
+    feats = pixel_features(img, bank)
+    counts, means = region_means(feats, sp.labels, sp.n)
+    u = graph.boundary_mean(sobel_magnitude(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)))
+    return RegionFrame(sp, graph, feats, counts, means, u)
+
+
+def labelled_gaussians(frame: RegionFrame, ground_mask: np.ndarray, min_purity: float = 0.9):
+    """Region Gaussians of a labelled image and their labels, for D-Fusion.
+
+    A region takes the majority label of its pixels (from ``ground_mask``, (H, W) bool); regions
+    less pure than ``min_purity`` straddle a ground/obstacle boundary and are left out.
+    Returns ``(GaussianSet, labels (k,) int8)``.
+    """
+    sp = frame.superpixels
+    gm = np.asarray(ground_mask, dtype=bool)
+    if gm.shape != sp.labels.shape:
+        raise ValueError(f"ground_mask {gm.shape} differs from the image {sp.labels.shape}")
+    frac = np.bincount(sp.labels.ravel(), weights=gm.ravel(), minlength=sp.n) / np.maximum(sp.sizes, 1)
+    lab = np.where(frac >= 0.5, GROUND, OBSTACLE).astype(np.int8)
+    pure = np.maximum(frac, 1 - frac) >= min_purity
+    # statistics of the majority-label pixels only
+    pix_ok = gm == (lab[sp.labels] == GROUND)
+    cnt, mu, C = region_gaussians(frame.features, sp.labels, sp.n, mask=pix_ok)
+    idx = np.flatnonzero(pure & (cnt > 1))
+    return GaussianSet(cnt[idx], mu[idx], C[idx]), lab[idx]
+
+
+class SurfaceClassifier:
+    """Per-superpixel ground/obstacle classifier with an MRF and a ground-plane motion cue.
+
+    Parameters
+    ----------
+    world_model : a fitted (or empty, for self-supervision from nothing) :class:`WorldModel`.
+    params : :class:`SurfaceParams`.
+    bank : Gabor bank (default: the paper's 5 frequencies × 4 orientations).
+    """
+
+    def __init__(self, world_model: WorldModel, params: SurfaceParams | None = None, bank: GaborBank | None = None):
+        self.world_model = world_model
+        self.params = params or SurfaceParams()
+        self.bank = bank or GaborBank()
+
+    def describe(self, image_bgr: np.ndarray) -> RegionFrame:
+        return describe(image_bgr, self.params, self.bank)
+
+    def problem(self, frame: RegionFrame, motion: MotionCue | None = None):
+        """(MRFProblem, λ, π) for a frame and an optional motion cue."""
+        p = self.params
+        cls = self.world_model.classify(frame.means)
+        pi = np.minimum(cls.confidence, p.confidence_cap)
+        h = pi * cls.label
+        if motion is not None and motion.valid:
+            h = h + p.kappa * motion.evidence
+        w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
+        return MRFProblem(h, frame.graph.edges, w), cls.label, pi
+
+    def classify(
+        self,
+        image_bgr: np.ndarray | None = None,
+        motion: MotionCue | None = None,
+        *,
+        frame: RegionFrame | None = None,
+        mrf: bool = True,
+        solver: str = "graphcut",
+        rng=None,
+    ) -> SurfaceMap:
+        """Classify one frame (give the image, or a ``frame`` from :meth:`describe`).
+
+        Parameters
+        ----------
+        motion : the frame's motion cue (None: appearance only; an invalid cue is ignored).
+        mrf : False gives the world model's nearest-Gaussian labels λ_i alone.
+        solver : "graphcut" (exact) or "gibbs" (annealed sampler, seeded by ``rng``).
+        """
+        if solver not in ("graphcut", "gibbs"):
+            raise ValueError(f"solver must be 'graphcut' or 'gibbs', got {solver!r}")
+        t = {}
+        t0 = time.perf_counter()
+        if frame is None:
+            if image_bgr is None:
+                raise ValueError("classify needs image_bgr or frame")
+            frame = self.describe(image_bgr)
+            t["describe"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        prob, lam, pi = self.problem(frame, motion)
+        t["world_model"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        reason = ""
+        if self.world_model.n_gaussians == 0 and (motion is None or not motion.valid):
+            reason = "empty world model and no motion cue: nothing to classify with"
+        if mrf:
+            if solver == "graphcut":
+                y = solve_graphcut(prob)
+            else:
+                y0 = np.where(lam != 0, lam, OBSTACLE)
+                y, _ = gibbs_anneal(prob, y0, rng=rng)
+            e = energy(prob, y)
+            f = local_field(prob, y)
+        else:
+            y = np.where(lam != 0, lam, OBSTACLE).astype(np.int8)
+            e = float("nan")
+            f = prob.field
+        t["mrf"] = time.perf_counter() - t2
+        pr = 0.5 * (1.0 + np.tanh(f / self.params.prob_temperature))  # 1/(1+exp(-2f/T))
+        labels = frame.superpixels.labels
+        return SurfaceMap(
+            ground_mask=(y == GROUND)[labels],
+            p_ground=pr.astype(np.float32)[labels],
+            region_label=np.asarray(y, np.int8),
+            initial_label=np.asarray(lam, np.int8),
+            confidence=pi,
+            motion_evidence=None if motion is None or not motion.valid else motion.evidence,
+            energy=e,
+            timings_s=t,
+            frame=frame,
+            valid=not reason,
+            reason=reason,
+        )
+
+    def self_supervise(self, result: SurfaceMap, motion: MotionCue, z_min: float = 0.5, agree: bool = True) -> int:
+        """Teach the world model from one frame's confident motion evidence; returns regions added.
+
+        Regions with ``|z_i| >= z_min`` take the label sign(z_i); with ``agree`` only those where the
+        motion-aware MRF result has the same label. Their Gaussians are fused in by
+        ``WorldModel.partial_fit`` (incremental D-Fusion).
+        """
+        if not motion.valid or result.frame is None:
+            return 0
+        z = motion.evidence
+        sel = np.abs(z) >= z_min
+        lab = np.where(z > 0, GROUND, OBSTACLE).astype(np.int8)
+        if agree:
+            sel &= result.region_label == lab
+        idx = np.flatnonzero(sel)
+        if idx.size == 0:
+            return 0
+        fr = result.frame
+        cnt, mu, C = region_gaussians(fr.features, fr.superpixels.labels, fr.superpixels.n)
+        self.world_model.partial_fit(GaussianSet(cnt[idx], mu[idx], C[idx]), lab[idx])
+        return int(idx.size)
