@@ -32,8 +32,6 @@ ID_GROUND = -1
 #: ``obstacle_id`` of pixels whose ray hit nothing (sky, beyond the horizon).
 ID_NOTHING = -2
 
-# Part codes stored per pixel during the z-buffer pass.
-_P_SIDE_NX, _P_SIDE_PX, _P_SIDE_NY, _P_SIDE_PY, _P_TOP, _P_BOTTOM, _P_CYL_SIDE = range(7)
 #: Ray parameters below this are "at the origin" (self-hits of a rangefinder on its own surface).
 _T_MIN = 1e-4
 #: How far a standing obstacle reaches below the ground at its lowest footprint corner, so that on
@@ -129,65 +127,52 @@ def _solids(scenario: Scenario) -> tuple[_Solid, ...]:
     return tuple(out)
 
 
-def _safe(d):
-    """Direction components with exact zeros nudged, so slab divisions give huge, not NaN, values."""
-    return np.where(np.abs(d) < 1e-12, np.asarray(1e-12, dtype=d.dtype), d)
-
-
 def _intersect_box(sol: _Solid, oN, oE, oD, dN, dE, dD):
     """Ray–box slab test in the box's yawed frame.
 
     ``o*`` are origin components (scalars or arrays, NED, m), ``d*`` direction arrays. Returns the
-    ray parameter ``t`` of the entry point (``inf`` on a miss or from inside) and the part code.
+    ray parameter ``t`` of the entry point (``inf`` on a miss, or when the origin is inside).
+    A direction component of exactly zero gives ±inf slab bounds, which the min/max handle; the
+    measure-zero case of an origin exactly on a face plane gives NaN, i.e. a miss.
     """
     c, s = sol.cos_yaw, sol.sin_yaw
     rn, re = oN - sol.north_m, oE - sol.east_m
     ox, oy, oz = c * rn + s * re, -s * rn + c * re, -oD  # z = altitude (up)
-    dx, dy, dz = _safe(c * dN + s * dE), _safe(-s * dN + c * dE), _safe(-dD)
-    ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / dz
-    tx1, tx2 = (-sol.half_x_m - ox) * ix, (sol.half_x_m - ox) * ix
-    ty1, ty2 = (-sol.half_y_m - oy) * iy, (sol.half_y_m - oy) * iy
-    tz1, tz2 = (sol.bottom_alt_m - oz) * iz, (sol.top_alt_m - oz) * iz
-    txn, tyn, tzn = np.minimum(tx1, tx2), np.minimum(ty1, ty2), np.minimum(tz1, tz2)
-    tfar = np.minimum(np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2)), np.maximum(tz1, tz2))
-    tnear = np.maximum(np.maximum(txn, tyn), tzn)
-    hit = (tnear <= tfar) & (tnear > _T_MIN)
-    # Entry face: the slab whose near plane is the last one crossed; which side from the ray sign.
-    part = np.where(
-        tnear == tzn,
-        np.where(dz < 0, _P_TOP, _P_BOTTOM),
-        np.where(tnear == txn, np.where(dx > 0, _P_SIDE_NX, _P_SIDE_PX), np.where(dy > 0, _P_SIDE_NY, _P_SIDE_PY)),
-    ).astype(np.int8)
-    return np.where(hit, tnear, np.inf), part
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ix, iy, iz = 1.0 / (c * dN + s * dE), 1.0 / (c * dE - s * dN), -1.0 / dD
+        tx1, tx2 = (-sol.half_x_m - ox) * ix, (sol.half_x_m - ox) * ix
+        ty1, ty2 = (-sol.half_y_m - oy) * iy, (sol.half_y_m - oy) * iy
+        tz1, tz2 = (sol.bottom_alt_m - oz) * iz, (sol.top_alt_m - oz) * iz
+        tnear = np.maximum(np.maximum(np.minimum(tx1, tx2), np.minimum(ty1, ty2)), np.minimum(tz1, tz2))
+        tfar = np.minimum(np.minimum(np.maximum(tx1, tx2), np.maximum(ty1, ty2)), np.maximum(tz1, tz2))
+        hit = (tnear <= tfar) & (tnear > _T_MIN)
+    return np.where(hit, tnear, np.inf)
 
 
 def _intersect_cylinder(sol: _Solid, oN, oE, oD, dN, dE, dD):
-    """Ray–cylinder (side and end disks). Same conventions as :func:`_intersect_box`."""
+    """Ray–cylinder: the side and the end disks. Same conventions as :func:`_intersect_box`."""
     ox, oy, oz = oN - sol.north_m, oE - sol.east_m, -oD
-    dx, dy, dz = dN, dE, -dD
     r2 = sol.radius_m**2
-    a = dx * dx + dy * dy
-    b = ox * dx + oy * dy  # half of the usual b
-    cc = ox * ox + oy * oy - r2
-    disc = b * b - a * cc
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
-        alt = oz + t_side * dz
-        side_ok = (disc >= 0) & (a > 1e-12) & (t_side > _T_MIN) & (alt <= sol.top_alt_m) & (alt >= sol.bottom_alt_m)
-        t_side = np.where(side_ok, t_side, np.inf)
-        dz_s = _safe(dz)
-        t_top = (sol.top_alt_m - oz) / dz_s
-        t_bot = (sol.bottom_alt_m - oz) / dz_s
-    top_ok = (oz >= sol.top_alt_m) & (dz < 0) & (t_top > _T_MIN)
-    top_ok &= (ox + t_top * dx) ** 2 + (oy + t_top * dy) ** 2 <= r2
-    bot_ok = (oz <= sol.bottom_alt_m) & (dz > 0) & (t_bot > _T_MIN)
-    bot_ok &= (ox + t_bot * dx) ** 2 + (oy + t_bot * dy) ** 2 <= r2
-    t_cap = np.where(top_ok, t_top, np.where(bot_ok, t_bot, np.inf))
-    cap_part = np.where(top_ok, _P_TOP, _P_BOTTOM)
-    use_cap = t_cap < t_side
-    t = np.where(use_cap, t_cap, t_side)
-    part = np.where(use_cap, cap_part, _P_CYL_SIDE).astype(np.int8)
-    return t, part
+    scalar_origin = np.ndim(oz) == 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = dN * dN + dE * dE
+        b = ox * dN + oy * dE  # half of the usual b
+        cc = ox * ox + oy * oy - r2
+        # Entry root; a negative discriminant gives NaN and fails every comparison below (a miss).
+        t = (-b - np.sqrt(b * b - a * cc)) / a
+        alt = oz - t * dD
+        t = np.where((t > _T_MIN) & (alt <= sol.top_alt_m) & (alt >= sol.bottom_alt_m), t, np.inf)
+        # End disks: seen only from above the top (looking down) or below the bottom (looking up).
+        for z_cap, sign in ((sol.top_alt_m, 1.0), (sol.bottom_alt_m, -1.0)):
+            above = (oz - z_cap) * sign >= 0
+            if scalar_origin and not above:
+                continue
+            t_cap = (oz - z_cap) / dD  # alt(t) = oz - t·dD = z_cap
+            ok = (t_cap > _T_MIN) & ((ox + t_cap * dN) ** 2 + (oy + t_cap * dE) ** 2 <= r2)
+            if not scalar_origin:
+                ok &= above
+            t = np.where(ok & (t_cap < t), t_cap, t)
+    return t
 
 
 def _intersect(sol: _Solid, *args):
@@ -228,7 +213,7 @@ def raycast(scenario: Scenario, origins_ned: np.ndarray, dirs_ned: np.ndarray):
     best = _intersect_ground(scenario.ground_plane, *args)
     ids = np.where(np.isfinite(best), ID_GROUND, ID_NOTHING).astype(np.int16)
     for sol in _solids(scenario):
-        t, _ = _intersect(sol, *args)
+        t = _intersect(sol, *args)
         closer = t < best
         best = np.where(closer, t, best)
         ids[closer] = sol.index
@@ -265,6 +250,7 @@ class Renderer:
         self._corners = (
             np.stack([s.corners_ned for s in self._solids]) if self._solids else np.zeros((0, 8, 3))
         )
+        self._table = _solid_table(self._solids)
         self._textures: dict[Path, MipTexture] = {}
         for path in [scenario.ground.texture, *[p.texture for p in scenario.patches], *[s.texture for s in self._solids]]:
             self._texture(path)
@@ -319,20 +305,18 @@ class Renderer:
         else:
             depth = np.full((H, W), np.inf, np.float32)
         surf = np.full((H, W), ID_GROUND, np.int16)
-        part = np.zeros((H, W), np.int8)
 
         # Obstacles: z-buffer over the screen rectangle each can cover.
         zero = np.float32(0.0)
-        visible = []
+        any_obstacle = False
         for sol, sl in self._on_screen(R, c):
-            t, p = _intersect(_relative(sol, c), zero, zero, zero, dN[sl], dE[sl], dD[sl])
+            t = _intersect(_relative(sol, c), zero, zero, zero, dN[sl], dE[sl], dD[sl])
             closer = t < depth[sl]
             if not closer.any():
                 continue
             np.copyto(depth[sl], t, where=closer)
             np.copyto(surf[sl], np.int16(sol.index), where=closer)
-            np.copyto(part[sl], p, where=closer)
-            visible.append((sol, sl))
+            any_obstacle = True
 
         hit = depth < np.inf
         all_hit = bool(hit.all())
@@ -341,27 +325,33 @@ class Renderer:
             surf[~hit] = ID_NOTHING
         pN, pE, pD = t0 * dN, t0 * dE, t0 * dD  # hit points relative to the camera
 
-        img = self._shade_ground(depth, t0, nd_ground, pN, pE, c)
-        for sol, sl in visible:
-            self._shade_solid(img, sol, sl, surf, part, depth, pN, pE, pD, dN, dE, dD, c)
+        # The image is built as three float32 planes (B, G, R): numpy broadcasting into an
+        # interleaved last axis of 3 is an order of magnitude slower than plane-wise work.
+        planes = self._shade_ground(depth, t0, nd_ground, pN, pE, c)
+        if any_obstacle:
+            self._shade_solids(planes, surf, depth, pN, pE, pD, dN, dE, dD, c)
         if not all_hit:
-            img[~hit] = np.asarray(self.scenario.lighting.background_bgr, np.float32)
+            miss = ~hit
+            for pl, bg in zip(planes, self.scenario.lighting.background_bgr):
+                pl[miss] = bg
         std = self.scenario.lighting.noise_std
+        # Luminance noise, the same on the three channels, so the grey image has exactly noise_std
+        # (and it costs one Gaussian per pixel instead of three). +0.5 rounds in the conversion.
         if noise and std > 0:
-            # Luminance noise, the same on the three channels, so the grey image has exactly noise_std
-            # (and it costs one Gaussian per pixel instead of three).
-            img += (self._rng.standard_normal((H, W), dtype=np.float32) * np.float32(std))[..., None]
-        image = _to_uint8(img)
+            offset = self._rng.standard_normal((H, W), dtype=np.float32) * np.float32(std) + np.float32(0.5)
+        else:
+            offset = np.float32(0.5)
+        for pl in planes:
+            pl += offset
+            np.clip(pl, 0.0, 255.0, out=pl)
+        image = cv2.merge([pl.astype(np.uint8) for pl in planes])
 
         # Height above ground = hit altitude − ground altitude at the hit's north/east, evaluated
         # relative to the camera so that float32 keeps millimetres far from the origin.
         slope_n, slope_e = -n[0] / n[2], -n[1] / n[2]  # ground altitude rise per m north / east
         cam_hag = float(-c[2] - plane.altitude_at(c[0], c[1]))
         hag = np.float32(cam_hag) - pD - np.float32(slope_n) * pN - np.float32(slope_e) * pE
-        points = np.empty((H, W, 3), np.float32)
-        np.add(pN, np.float32(c[0]), out=points[..., 0])
-        np.add(pE, np.float32(c[1]), out=points[..., 1])
-        np.add(pD, np.float32(c[2]), out=points[..., 2])
+        points = cv2.merge([pN + np.float32(c[0]), pE + np.float32(c[1]), pD + np.float32(c[2])])
         if not all_hit:
             hag[~hit] = np.nan
             points[~hit] = np.nan
@@ -405,18 +395,19 @@ class Renderer:
                 out.append((sol, (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))))
         return out
 
-    def _lod(self, depth, nd_abs, norm, scale_m_px):
-        """log2 of the pixel footprint in texture pixels.
+    def _lod(self, depth, nd_abs, norm, inv_scale):
+        """log2 of the pixel footprint in texture pixels (any shape; ``inv_scale`` scalar or array).
 
         A pixel spans about ``1/(f·|d|)`` rad across its ray ``d = (x, y, 1)``; at range ``t·|d|`` and
         incidence cos ``|n·d|/|d|`` on the surface that is ``t·|d| / (f·|n·d|)`` metres along the
         stretched direction (the larger of the two footprint axes, as GPUs choose it).
         """
         fp = depth * norm
-        fp *= np.float32(self._inv_f / scale_m_px)
+        fp *= self._inv_f * inv_scale
         fp /= np.maximum(nd_abs, np.float32(1e-6))
         np.maximum(fp, np.float32(1e-6), out=fp)
-        return np.log2(fp)
+        # cv2.log is ~4x faster than np.log2 here; it takes a 2-D view.
+        return (cv2.log(fp.reshape(fp.shape[0], -1) if fp.ndim != 1 else fp.reshape(-1, 1)) * np.float32(1.0 / np.log(2.0))).reshape(fp.shape)
 
     def _shade(self, normal_dot_sun):
         li = self.scenario.lighting
@@ -424,94 +415,140 @@ class Renderer:
             np.float32(li.ambient) + np.float32(1.0 - li.ambient) * np.maximum(normal_dot_sun, np.float32(0.0))
         )
 
-    def _shade_ground(self, depth, t0, nd_ground, pN, pE, c):
-        """Colour of the ground (and its patches) at every pixel, as (H*W, 3) float32.
+    def _shade_ground(self, depth, t0, nd_ground, pN, pE, c) -> list[np.ndarray]:
+        """B, G, R float32 planes of the ground (and its patches) at every pixel.
 
         The whole frame is textured (no gathers: the ground usually fills most of it); obstacle and
         background pixels are overwritten afterwards.
         """
         sc = self.scenario
-        H, W = depth.shape
-        shade = self._shade(np.float32(sc.ground_plane.normal_ned @ self._sun))
-        # Texture column = east / scale, row = -north / scale. Subtract whole texture periods from
-        # the camera position in float64 first, so float32 coordinates stay small and exact.
+        shade = float(self._shade(np.float32(sc.ground_plane.normal_ned @ self._sun)))
+        # Texture column = east / scale, row = -north / scale; the camera's own (large) coordinate
+        # goes in as a float64 offset, the per-pixel part relative to it stays small in float32.
         g = sc.ground
-        tex = self._texture(g.texture)
         inv = 1.0 / g.scale_m_px
-        pw, ph = tex.periods[0]
-        u_c = (c[1] * inv) % pw
-        v_c = (-c[0] * inv) % ph
-        lod = self._lod(t0, np.abs(nd_ground), self._ray_norm, g.scale_m_px)
-        u = pE * np.float32(inv) + np.float32(u_c)
-        v = pN * np.float32(-inv) + np.float32(v_c)
-        col = sample_mip(tex, u, v, lod)
-        img = np.empty((H, W, 3), np.float32)
-        np.multiply(col, shade * np.asarray(g.tint_bgr, np.float32), out=img)
+        lod = self._lod(t0, np.abs(nd_ground), self._ray_norm, np.float32(inv))
+        planes = sample_mip(
+            self._texture(g.texture), pE * np.float32(inv), pN * np.float32(-inv), lod, c[1] * inv, -c[0] * inv
+        )
+        out = _tinted(planes, shade, g.tint_bgr)
+        if sc.patches:
+            gN, gE = pN + np.float32(c[0]), pE + np.float32(c[1])
+            finite = depth < np.inf
         for p in sc.patches:
-            gN = pN + np.float32(c[0])
-            gE = pE + np.float32(c[1])
             inside = (gN >= p.north_m[0]) & (gN <= p.north_m[1]) & (gE >= p.east_m[0]) & (gE <= p.east_m[1])
-            inside &= depth < np.inf
-            rr, cc = np.nonzero(inside)
-            if rr.size == 0:
+            inside &= finite
+            flat = np.flatnonzero(inside)
+            if flat.size == 0:
                 continue
-            pinv = np.float32(1.0 / p.scale_m_px)
-            lod_p = lod[rr, cc] + np.float32(np.log2(g.scale_m_px / p.scale_m_px))
-            col = sample_mip(self._texture(p.texture), gE[rr, cc] * pinv, -gN[rr, cc] * pinv, lod_p)
-            img[rr, cc] = col * (shade * np.asarray(p.tint_bgr, np.float32))
-        return img
+            pinv = 1.0 / p.scale_m_px
+            lod_p = lod.ravel()[flat] + np.float32(np.log2(pinv / inv))
+            cols = sample_mip(
+                self._texture(p.texture), pE.ravel()[flat] * np.float32(pinv), pN.ravel()[flat] * np.float32(-pinv),
+                lod_p, c[1] * pinv, -c[0] * pinv,
+            )
+            for o, col in zip(out, _tinted(cols, shade, p.tint_bgr)):
+                o.ravel()[flat] = col
+        return out
 
-    def _shade_solid(self, img, sol, sl, surf, part, depth, pN, pE, pD, dN, dE, dD, c):
-        rr, cc = np.nonzero(surf[sl] == sol.index)
-        if rr.size == 0:
-            return
-        rr += sl[0].start
-        cc += sl[1].start
-        pt = part[rr, cc]
-        # Hit point relative to the obstacle's footprint centre (N, E) and as altitude (up).
-        hN = pN[rr, cc] + np.float32(c[0] - sol.north_m)
-        hE = pE[rr, cc] + np.float32(c[1] - sol.east_m)
-        alt = -(pD[rr, cc] + np.float32(c[2]))
-        dn, de, dd = dN[rr, cc], dE[rr, cc], dD[rr, cc]
-        inv = np.float32(1.0 / sol.scale_m_px)
-        cs, sn = np.float32(sol.cos_yaw), np.float32(sol.sin_yaw)
-        # Face normals (NED) and texture coordinates per part.
-        nN = np.zeros(rr.size, np.float32)
-        nE = np.zeros(rr.size, np.float32)
-        nD = np.zeros(rr.size, np.float32)
-        u = np.empty(rr.size, np.float32)
-        v = (np.float32(sol.top_alt_m) - alt) * inv  # sides: row = depth below the top
-        cap = (pt == _P_TOP) | (pt == _P_BOTTOM)
-        # Caps use world north/east like the ground, so a roof reads as a map.
-        u[cap] = (hE[cap] + np.float32(sol.east_m)) * inv
-        v[cap] = -(hN[cap] + np.float32(sol.north_m)) * inv
-        nD[pt == _P_TOP] = -1.0
-        nD[pt == _P_BOTTOM] = 1.0
-        if sol.kind == "box":
-            x = cs * hN + sn * hE
-            y = -sn * hN + cs * hE
-            hx, hy = np.float32(sol.half_x_m), np.float32(sol.half_y_m)
-            sx, sy = 2 * hx, 2 * hy
-            # Along-perimeter coordinate, continuous around the corners: -y face, +x, +y, -x.
-            for code, s_along, ax_n, ax_e in (
-                (_P_SIDE_NY, x + hx, sn, -cs),
-                (_P_SIDE_PX, sx + (y + hy), cs, sn),
-                (_P_SIDE_PY, sx + sy + (hx - x), -sn, cs),
-                (_P_SIDE_NX, 2 * sx + sy + (hy - y), -cs, -sn),
-            ):
-                m = pt == code
-                u[m] = s_along[m] * inv
-                nN[m], nE[m] = ax_n, ax_e
-        else:
-            m = pt == _P_CYL_SIDE
-            r = np.float32(sol.radius_m)
-            u[m] = r * np.arctan2(hE[m], hN[m]) * inv
-            nN[m], nE[m] = hN[m] / r, hE[m] / r
-        nd = np.abs(nN * dn + nE * de + nD * dd)
-        lod = self._lod(depth[rr, cc], nd, self._ray_norm[rr, cc], sol.scale_m_px)
+    def _shade_solids(self, planes, surf, depth, pN, pE, pD, dN, dE, dD, c):
+        """Texture and shade every obstacle pixel into the B, G, R planes, in one vectorised pass.
+
+        Per-pixel obstacle parameters come from a table indexed by obstacle id; which face was hit
+        is read off the hit point (the nearest face plane), which is cheaper than tracking faces
+        through the z-buffer pass. Selections are arithmetic blends (x + m·(y − x)), not np.where:
+        with random masks that is several times faster. Texture look-ups are grouped per file.
+        """
+        flat = np.flatnonzero(surf.ravel() >= 0)
+        ids = surf.ravel()[flat]
+        tb = self._table
+        take = lambda a: a.ravel().take(flat)  # noqa: E731
+        col_of = lambda a: a.take(ids)  # noqa: E731
+        cosy, siny, hx, hy = col_of(tb["cos"]), col_of(tb["sin"]), col_of(tb["hx"]), col_of(tb["hy"])
+        top, bottom, cyl = col_of(tb["top"]), col_of(tb["bottom"]), col_of(tb["cyl"])
+        north, east = col_of(tb["north"]), col_of(tb["east"])
+        # Hit point relative to the footprint centre (N, E), and altitude (up).
+        hN = take(pN) + (np.float32(c[0]) - north)
+        hE = take(pE) + (np.float32(c[1]) - east)
+        alt = -take(pD) - np.float32(c[2])
+        d_cap = np.minimum(np.abs(alt - top), np.abs(alt - bottom))
+        # Box-frame coordinates and distances to the side planes; for a cylinder the radial one.
+        x, y = cosy * hN + siny * hE, cosy * hE - siny * hN
+        rho = np.sqrt(hN * hN + hE * hE)
+        ax, ay = np.abs(x), np.abs(y)
+        d_x = np.abs(ax - hx)
+        d_x += cyl * (np.abs(rho - hx) - d_x)
+        d_y = np.abs(ay - hy) + cyl * np.float32(1e30)
+        # Faces: side along ±x (cylinder: the side), side along ±y, cap (top or bottom).
+        cap = ((d_cap < d_x) & (d_cap < d_y)).astype(np.float32)
+        on_y = ((d_y <= d_x) & (d_y <= d_cap)).astype(np.float32)
+        on_x = np.float32(1.0) - cap - on_y
+        sgn_x, sgn_y = np.sign(x), np.sign(y)
+        inv_rho = np.float32(1.0) / np.maximum(rho, np.float32(1e-6))
+        # Normals: box ±x axis = ±(cos, sin), ±y axis = ±(-sin, cos) in north/east; cylinder radial;
+        # caps up (top) or down (bottom).
+        xN = sgn_x * cosy
+        xN += cyl * (hN * inv_rho - xN)
+        xE = sgn_x * siny
+        xE += cyl * (hE * inv_rho - xE)
+        nN = on_x * xN - on_y * sgn_y * siny
+        nE = on_x * xE + on_y * sgn_y * cosy
+        nD = cap * np.sign(alt - (top + bottom) * np.float32(0.5)) * np.float32(-1.0)
+        # Side texture column: along-perimeter coordinate, continuous around a box's corners
+        # (-y face s = x + hx, then +x, +y, -x faces); r·angle around a cylinder.
+        sx, sy = 2 * hx, 2 * hy
+        neg_y, pos_x = (sgn_y < 0).astype(np.float32), (sgn_x > 0).astype(np.float32)
+        s_y = sx + sy + (hx - x)
+        s_y += neg_y * ((x + hx) - s_y)
+        s_x = 2 * sx + sy + (hy - y)
+        s_x += pos_x * ((sx + (y + hy)) - s_x)
+        u_side = s_y + on_x * (s_x - s_y)
+        angle = cv2.phase(hN.reshape(-1, 1), hE.reshape(-1, 1)).reshape(-1)  # atan2(E, N) in [0, 2π)
+        u_side += cyl * (hx * angle - u_side)
+        # Caps use world north/east like the ground (a roof reads as a map); side rows run down
+        # from the top.
+        inv = col_of(tb["inv_scale"])
+        u = (u_side + cap * ((hE + east) - u_side)) * inv
+        v_side = top - alt
+        v = (v_side + cap * (-(hN + north) - v_side)) * inv
+        nd = np.abs(nN * take(dN) + nE * take(dE) + nD * take(dD))
+        lod = self._lod(take(depth), nd, take(self._ray_norm), inv)
         shade = self._shade(nN * self._sun[0] + nE * self._sun[1] + nD * self._sun[2])
-        col = sample_mip(self._texture(sol.texture), u, v, lod)
-        img[rr, cc] = col * (shade[:, None] * sol.tint_bgr)
+        tex_id = col_of(tb["tex"])
+        single = tex_id.min() == tex_id.max()
+        for k in (np.unique(tex_id) if not single else tex_id[:1]):
+            sel = slice(None) if single else np.flatnonzero(tex_id == k)
+            cols = sample_mip(self._texture(tb["tex_paths"][k]), u[sel], v[sel], lod[sel])
+            fl, ii, sh = flat[sel], ids[sel], shade[sel]
+            for ch in range(3):
+                gain = sh * tb["tint"][:, ch].take(ii)
+                planes[ch].ravel()[fl] = cols[min(ch, len(cols) - 1)] * gain
+
+
+def _tinted(planes: list[np.ndarray], shade: float, tint_bgr) -> list[np.ndarray]:
+    """B, G, R planes = texture planes (one grey plane is replicated) × shade × tint."""
+    return [planes[min(k, len(planes) - 1)] * np.float32(shade * tint_bgr[k]) for k in range(3)]
+
+
+def _solid_table(solids) -> dict:
+    """Per-obstacle parameters as float32 arrays indexed by obstacle id (for vectorised shading)."""
+    paths = sorted({s.texture for s in solids})
+    f32 = lambda vals: np.asarray(vals, np.float32)  # noqa: E731
+    return dict(
+        north=f32([s.north_m for s in solids]),
+        east=f32([s.east_m for s in solids]),
+        cos=f32([s.cos_yaw for s in solids]),
+        sin=f32([s.sin_yaw for s in solids]),
+        hx=f32([s.half_x_m for s in solids]),
+        hy=f32([s.half_y_m for s in solids]),
+        top=f32([s.top_alt_m for s in solids]),
+        bottom=f32([s.bottom_alt_m for s in solids]),
+        cyl=np.asarray([s.kind == "cylinder" for s in solids], bool),
+        inv_scale=f32([1.0 / s.scale_m_px for s in solids]),
+        tint=np.ascontiguousarray(f32([s.tint_bgr for s in solids]).reshape(-1, 3)),
+        tex=np.asarray([paths.index(s.texture) for s in solids], np.int32),
+        tex_paths=paths,
+    )
 
 
 def _relative(sol: _Solid, c: np.ndarray) -> _Solid:
@@ -521,11 +558,3 @@ def _relative(sol: _Solid, c: np.ndarray) -> _Solid:
         sol.half_x_m, sol.half_y_m, sol.radius_m, sol.top_alt_m + float(c[2]), sol.bottom_alt_m + float(c[2]),
         sol.texture, sol.scale_m_px, sol.tint_bgr, sol.corners_ned,
     )
-
-
-def _to_uint8(img: np.ndarray) -> np.ndarray:
-    """float32 grey levels → uint8, rounded and saturated."""
-    out = np.empty(img.shape, np.uint8)
-    np.clip(np.rint(img), 0, 255, out=img)
-    out[...] = img
-    return out

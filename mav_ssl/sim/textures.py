@@ -89,76 +89,118 @@ def build_mip(img: np.ndarray) -> MipTexture:
     return MipTexture(tuple(levels), tuple(periods), channels)
 
 
-def _remap_level(tex: MipTexture, lvl: int, u0: np.ndarray, v0: np.ndarray) -> np.ndarray:
-    """Bilinear samples of level ``lvl`` at level-0 coordinates ``u0, v0`` (2-D float32 maps).
+def _remap_level(tex: MipTexture, lvl: int, u: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
+    """Bilinear samples of level ``lvl`` at level-0 coordinates ``u, v`` already reduced to the
+    level-0 tile, [0, W0) × [0, H0); returns ``C`` float32 planes shaped like ``u``.
 
-    Returns (rows, cols, C) float32.
+    Every level's period is the level-0 period / 2^l exactly (see :func:`build_mip`), so one
+    reduction at level 0 serves all levels.
     """
-    pw, ph = tex.periods[lvl]
     s = np.float32(1.0 / (1 << lvl))
-    # Reduce to one period (floor is ~30x faster than np.mod on float32), then shift into the padding.
-    u = u0 * s
-    u -= np.floor(u * np.float32(1.0 / pw)) * np.float32(pw)
-    u += np.float32(tex.pad)
-    v = v0 * s
-    v -= np.floor(v * np.float32(1.0 / ph)) * np.float32(ph)
-    v += np.float32(tex.pad)
+    mu = u * s
+    mu += np.float32(tex.pad)
+    mv = v * s
+    mv += np.float32(tex.pad)
     if tex.channels == 1:
-        out = cv2.remap(tex.levels[lvl], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    else:
-        # For 3 channels the fixed-point maps pay for their conversion (measured 0.55 vs 0.85 ms).
-        m1, m2 = cv2.convertMaps(u, v, cv2.CV_16SC2)
-        out = cv2.remap(tex.levels[lvl], m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(u.shape + (tex.channels,)).astype(np.float32)
+        out = cv2.remap(tex.levels[lvl], mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return [out.astype(np.float32)]
+    # For 3 channels the fixed-point maps pay for their conversion (measured 0.55 vs 0.85 ms).
+    m1, m2 = cv2.convertMaps(mu, mv, cv2.CV_16SC2)
+    out = cv2.remap(tex.levels[lvl], m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # Split before converting: numpy converts interleaved (H, W, 3) uint8 ~15x slower than planes.
+    return [p.astype(np.float32) for p in cv2.split(out)]
 
 
-def sample_mip(tex: MipTexture, u0: np.ndarray, v0: np.ndarray, lod: np.ndarray) -> np.ndarray:
-    """Trilinear samples of a mip texture.
+def _reduce(rel: np.ndarray, off: float, period: int) -> np.ndarray:
+    """``rel + off`` reduced to [0, period): the offset in float64, per pixel only if needed."""
+    m = rel + np.float32(off % period)
+    if float(m.min()) < 0.0 or float(m.max()) >= period:
+        # floor is ~30x faster than np.mod on float32
+        m -= np.floor(m * np.float32(1.0 / period)) * np.float32(period)
+        # float32 rounding can land exactly on the period
+        m[m >= np.float32(period)] = 0.0
+    return m
+
+
+def sample_mip(tex: MipTexture, u_rel, v_rel, lod, u_off: float = 0.0, v_off: float = 0.0) -> list[np.ndarray]:
+    """Trilinear samples of a mip texture, as ``C`` planes (grey: one, BGR: three).
 
     Parameters
     ----------
     tex : the texture.
-    u0, v0 : float32 level-0 texture coordinates (column, row), any real value (the texture tiles);
-        any shape ``S`` (a 2-D map samples in place, anything else is laid out in rows of 256).
+    u_rel, v_rel : float32 level-0 texture coordinates (column, row) minus ``u_off, v_off``; any
+        real value (the texture tiles). Any shape ``S``: a 2-D map is sampled in place, anything
+        else is laid out in rows of 256 and looked up by level groups.
     lod : float32 level of detail of shape ``S``: ``log2`` of the pixel footprint in level-0
         texture pixels. Each sample blends the two levels nearest to it.
+    u_off, v_off : float64 offsets added to the coordinates (keeps float32 coordinates small).
 
     Returns
     -------
-    ``S + (C,)`` float32 grey levels, C = ``tex.channels``.
+    list of ``C`` float32 arrays of shape ``S``, grey levels.
     """
-    shape = np.shape(u0)
-    n = int(np.prod(shape))
-    if n == 0:
-        return np.empty(shape + (tex.channels,), np.float32)
-    u0 = np.asarray(u0, np.float32)
-    v0 = np.asarray(v0, np.float32)
+    shape = np.shape(u_rel)
+    u_rel = np.asarray(u_rel, np.float32)
+    v_rel = np.asarray(v_rel, np.float32)
     lod = np.clip(np.asarray(lod, np.float32), 0.0, tex.n_levels - 1.0)
-    if len(shape) != 2:
-        # cv2.remap needs a 2-D map with < 32767 rows and columns.
-        cols = 256
-        rows = -(-n // cols)
-        pad = rows * cols - n
+    if u_rel.size == 0:
+        return [np.empty(shape, np.float32) for _ in range(tex.channels)]
+    pw, ph = tex.periods[0]
+    u = _reduce(u_rel, u_off, pw)
+    v = _reduce(v_rel, v_off, ph)
+    if len(shape) == 2:
+        return _sample_dense(tex, u, v, lod)
+    planes = _sample_sparse(tex, u.ravel(), v.ravel(), lod.ravel())
+    return [p.reshape(shape) for p in planes]
 
-        def lay(a):
-            a = a.ravel()
-            return np.concatenate([a, np.zeros(pad, np.float32)]).reshape(rows, cols) if pad else a.reshape(rows, cols)
 
-        u0, v0, lod = lay(u0), lay(v0), lay(lod)
+def _sample_dense(tex: MipTexture, u, v, lod) -> list[np.ndarray]:
+    """Whole 2-D maps: remap every level the lods span, weighted (no gathers; 2-3 levels typically)."""
     lo_lvl = int(np.floor(lod.min()))
     hi_lvl = min(int(np.ceil(lod.max())), tex.n_levels - 1)
+    if lo_lvl == hi_lvl:
+        return _remap_level(tex, lo_lvl, u, v)
     out = None
     for lvl in range(lo_lvl, hi_lvl + 1):
-        if lo_lvl == hi_lvl:
-            w = None
+        w = np.float32(1.0) - np.abs(lod - np.float32(lvl))
+        np.maximum(w, 0.0, out=w)
+        planes = _remap_level(tex, lvl, u, v)
+        if out is None:
+            out = [p * w for p in planes]
         else:
-            w = np.float32(1.0) - np.abs(lod - np.float32(lvl))
-            np.maximum(w, 0.0, out=w)
-            if not w.any():
-                continue
-        a = _remap_level(tex, lvl, u0, v0)
-        if w is not None:
-            a *= w[..., None]
-        out = a if out is None else out + a
-    out = out.reshape(-1, tex.channels)[:n] if len(shape) != 2 else out
-    return out.reshape(shape + (tex.channels,))
+            for o, p in zip(out, planes):
+                o += p * w
+    return out
+
+
+def _lay(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    pad = rows * cols - a.size
+    return (np.concatenate([a, np.zeros(pad, a.dtype)]) if pad else a).reshape(rows, cols)
+
+
+def _sample_sparse(tex: MipTexture, u, v, lod) -> list[np.ndarray]:
+    """(N,) samples: grouped by level pair, so each sample is looked up in exactly two levels.
+
+    Each group is laid out as a (rows, 256) map because cv2.remap needs < 32767 rows and columns.
+    """
+    n = u.size
+    out = [np.empty(n, np.float32) for _ in range(tex.channels)]
+    top = tex.n_levels - 1
+    base = np.minimum(lod.astype(np.int32), max(top - 1, 0))
+    frac = lod - base
+    single = base.min() == base.max()
+    for lvl in (np.unique(base) if not single else base[:1]):
+        idx = slice(None) if single else np.flatnonzero(base == lvl)
+        uu, vv, ff = u[idx], v[idx], frac[idx]
+        m = uu.size
+        cols = min(256, m)
+        rows = -(-m // cols)
+        uu, vv = _lay(uu, rows, cols), _lay(vv, rows, cols)
+        a = [p.ravel()[:m] for p in _remap_level(tex, int(lvl), uu, vv)]
+        if top > 0 and ff.max() > 0:
+            b = [p.ravel()[:m] for p in _remap_level(tex, int(lvl) + 1, uu, vv)]
+            for pa, pb in zip(a, b):
+                pa += ff * (pb - pa)
+        for o, pa in zip(out, a):
+            o[idx] = pa
+    return out
