@@ -1,0 +1,190 @@
+"""Is the appearance sure?  Naive Bayes over texton distributions and the Shannon entropy of its posterior.
+
+Ho et al. 2015 §IV: two classes split at a roughness threshold ε̂_th — class 1 "obstacle"
+(roughness above the threshold), class 0 "no obstacle" — a Naive Bayes classifier
+``p(C_k | q) ∝ p(C_k) Π_i p(q_i | C_k)`` (eq. 7) learned online, and the entropy
+``H = -Σ_k p(C_k|q) log2 p(C_k|q)`` (eq. 8) in bits: 0 = sure, 1 = a coin toss.  High H means
+"appearance unsure here": the loop trusts flow and relearns.
+
+``kind="multinomial"``: the histogram is treated as ``n_patches`` independent texton draws
+(``counts = q · n_patches``), per-class texton probabilities with Laplace/Lidstone smoothing
+``alpha`` — the generative model the texton distribution itself assumes.
+``kind="gaussian"``: one Gaussian per histogram bin and class (what prtools' naivebc does with
+normal densities), merged online (Chan et al.) with ``var_smoothing`` added to the variances.
+
+The implementation is our own (a few lines, exact save/load); tests check it against
+scikit-learn's MultinomialNB / GaussianNB.
+"""
+from __future__ import annotations
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+
+from ._io import load_npz, save_npz
+
+__all__ = ["TextonNaiveBayes", "entropy_bits", "otsu_threshold"]
+
+
+def entropy_bits(proba: np.ndarray) -> np.ndarray:
+    """Shannon entropy in bits of each row of a probability table (n, k) (0·log 0 = 0): (n,) float64."""
+    P = np.asarray(proba, dtype=np.float64)
+    if P.ndim == 1:
+        P = P[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(P > 0, P * np.log2(np.where(P > 0, P, 1.0)), 0.0)
+    return -t.sum(axis=1)
+
+
+def otsu_threshold(values: np.ndarray, n_bins: int = 256) -> float:
+    """Threshold splitting 1-D values into two classes with maximal between-class variance (Otsu).
+
+    Used on the flow roughness ε* of the training frames to set ε̂_th without any ground truth.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[np.isfinite(v)]
+    if v.size < 2 or np.ptp(v) == 0:
+        raise ValueError(f"need >= 2 distinct finite values for a threshold, got {v.size} values")
+    hist, edges = np.histogram(v, bins=n_bins)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    w1 = v.size - w0
+    s0 = np.cumsum(hist * centres)
+    m0 = s0 / np.maximum(w0, 1)
+    m1 = (s0[-1] - s0) / np.maximum(w1, 1)
+    between = w0 * w1 * (m0 - m1) ** 2
+    between[(w0 == 0) | (w1 == 0)] = -1
+    return float(edges[int(np.argmax(between)) + 1])
+
+
+class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
+    """Two-class Naive Bayes on texton histograms, learned online.
+
+    Parameters
+    ----------
+    kind : {"multinomial", "gaussian"}, default "multinomial"
+    n_patches : float, default 100
+        Multinomial: patches a histogram stands for (``counts = q · n_patches``).
+    alpha : float, default 1.0
+        Multinomial smoothing (pseudo-count per texton and class).
+    var_smoothing : float, default 1e-9
+        Gaussian: fraction of the largest bin variance (over all samples) added to all variances,
+        as scikit-learn's GaussianNB.
+    fit_prior : bool, default False
+        Learn the class prior from the label counts; False = equal priors, which is how the paper
+        scores its classifier ("without considering the class prior").
+
+    Attributes
+    ----------
+    classes_ : array([0, 1])       class_count_ : (2,) float64
+    feature_count_ : (2, m) (multinomial)      theta_, var_ : (2, m) (gaussian)
+    """
+
+    def __init__(self, kind="multinomial", n_patches=100, alpha=1.0, var_smoothing=1e-9, fit_prior=False):
+        self.kind = kind
+        self.n_patches = n_patches
+        self.alpha = alpha
+        self.var_smoothing = var_smoothing
+        self.fit_prior = fit_prior
+
+    def _init(self, m):
+        if self.kind not in ("multinomial", "gaussian"):
+            raise ValueError(f"kind must be 'multinomial' or 'gaussian', got {self.kind!r}")
+        self.classes_ = np.array([0, 1])
+        self.n_features_in_ = m
+        self.class_count_ = np.zeros(2)
+        self.feature_count_ = np.zeros((2, m))
+        self.theta_ = np.zeros((2, m))
+        self.var_ = np.zeros((2, m))
+
+    def _check_X(self, X):
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 1:
+            X = X[None, :]
+        if X.ndim != 2 or (hasattr(self, "n_features_in_") and X.shape[1] != self.n_features_in_):
+            raise ValueError(f"X must be (n, {getattr(self, 'n_features_in_', 'm')}), got shape={X.shape}")
+        return X
+
+    def fit(self, X, y):
+        X = self._check_X(X)
+        self._init(X.shape[1])
+        return self.partial_fit(X, y)
+
+    def partial_fit(self, X, y, classes=None):
+        """Add samples; ``y`` in {0, 1} (1 = obstacle).  ``classes`` accepted for scikit-learn
+        compatibility and must be [0, 1] if given."""
+        if classes is not None and list(np.asarray(classes)) != [0, 1]:
+            raise ValueError(f"classes must be [0, 1], got {classes!r}")
+        X = self._check_X(X)
+        y = np.asarray(y).reshape(-1).astype(np.int64)
+        if y.size != X.shape[0] or np.any((y != 0) & (y != 1)):
+            raise ValueError(f"y must hold one label in {{0, 1}} per sample, got {np.unique(y)} for {X.shape[0]} samples")
+        if not hasattr(self, "class_count_"):
+            self._init(X.shape[1])
+        for c in (0, 1):
+            Xc = X[y == c]
+            n_new = Xc.shape[0]
+            if n_new == 0:
+                continue
+            n_old = self.class_count_[c]
+            self.feature_count_[c] += Xc.sum(axis=0) * float(self.n_patches)
+            # Chan et al. parallel merge of mean and variance
+            mu_new = Xc.mean(axis=0)
+            var_new = Xc.var(axis=0)
+            n = n_old + n_new
+            delta = mu_new - self.theta_[c]
+            m2 = self.var_[c] * n_old + var_new * n_new + delta ** 2 * n_old * n_new / n
+            self.theta_[c] = self.theta_[c] + delta * n_new / n
+            self.var_[c] = m2 / n
+            self.class_count_[c] = n
+        return self
+
+    def _joint_log_likelihood(self, X):
+        if not hasattr(self, "class_count_") or np.any(self.class_count_ == 0):
+            raise ValueError("TextonNaiveBayes needs samples of both classes before it can predict")
+        X = self._check_X(X)
+        if self.fit_prior:
+            log_prior = np.log(self.class_count_ / self.class_count_.sum())
+        else:
+            log_prior = np.full(2, np.log(0.5))
+        if self.kind == "multinomial":
+            fc = self.feature_count_ + float(self.alpha)
+            log_theta = np.log(fc) - np.log(fc.sum(axis=1, keepdims=True))
+            return (X * float(self.n_patches)) @ log_theta.T + log_prior
+        # as scikit-learn: var_smoothing times the largest per-bin variance of all data (pooled
+        # from the class moments, so it stays exact online)
+        n = self.class_count_[:, None]
+        mu = (n * self.theta_).sum(0) / n.sum()
+        total_var = (n * (self.var_ + self.theta_ ** 2)).sum(0) / n.sum() - mu ** 2
+        eps = max(float(self.var_smoothing) * float(total_var.max()), 1e-300)
+        var = self.var_ + eps
+        jll = -0.5 * np.sum(np.log(2 * np.pi * var), axis=1)[None, :] \
+            - 0.5 * ((X[:, None, :] - self.theta_[None]) ** 2 / var[None]).sum(axis=2)
+        return jll + log_prior
+
+    def predict_proba(self, X) -> np.ndarray:
+        """Posterior (n, 2): column 1 is p(obstacle | q)."""
+        jll = self._joint_log_likelihood(X)
+        jll -= jll.max(axis=1, keepdims=True)
+        p = np.exp(jll)
+        return p / p.sum(axis=1, keepdims=True)
+
+    def predict(self, X) -> np.ndarray:
+        return self.predict_proba(X).argmax(axis=1)
+
+    def entropy_bits(self, X) -> np.ndarray:
+        """Shannon entropy (bits) of the posterior for each row of X: (n,) in [0, 1]."""
+        return entropy_bits(self.predict_proba(X))
+
+    def save(self, path):
+        return save_npz(path, "TextonNaiveBayes", self.get_params(),
+                        {"class_count": self.class_count_, "feature_count": self.feature_count_,
+                         "theta": self.theta_, "var": self.var_}, {})
+
+    @classmethod
+    def load(cls, path) -> "TextonNaiveBayes":
+        params, a, _ = load_npz(path, "TextonNaiveBayes")
+        self = cls(**params)
+        self._init(a["theta"].shape[1])
+        self.class_count_, self.feature_count_ = a["class_count"], a["feature_count"]
+        self.theta_, self.var_ = a["theta"], a["var"]
+        return self
