@@ -91,7 +91,7 @@ def test_bad_samples_and_intervals():
     assert integrate_rates(t, w_nan, 0.1, 0.2).valid  # a bad sample elsewhere does not matter
     t_bad = t.copy()
     t_bad[50] = t_bad[49]
-    assert "do not increase" in integrate_rates(t_bad, w, 0.1, 0.2).reason
+    assert "not finite and increasing" in integrate_rates(t_bad, w, 0.1, 0.2).reason
     assert "backwards" in integrate_rates(t, w, 0.3, 0.2).reason
     assert not integrate_rates(t, w, np.nan, 0.2).valid
     assert not integrate_rates(t[:0], w[:0], 0.1, 0.2).valid

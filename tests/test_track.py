@@ -244,3 +244,73 @@ def test_configuration_errors_raise(kwargs):
 def test_invalid_tracks_have_consistent_empty_arrays():
     t = FlowTracks.invalid("first frame", np.nan, 1.0)
     assert t.points0_px.shape == (0, 2) and t.quality.shape == (0,) and t.n_tracks == 0
+
+
+def _bilinear(img, uv):
+    """Bilinear sample of an (H, W, C) float map at (N, 2) pixel positions."""
+    x0 = np.floor(uv[:, 0]).astype(int)
+    y0 = np.floor(uv[:, 1]).astype(int)
+    fx = (uv[:, 0] - x0)[:, None]
+    fy = (uv[:, 1] - y0)[:, None]
+    a, b = img[y0, x0], img[y0, x0 + 1]
+    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def test_rendered_lateral_flight_over_flat_ground_end_to_end():
+    # Track rendered frames of a multicopter-like flight (rotations, gyro off the frame clock),
+    # derotate with the flight's gyro and fit: the tracked flow matches the renderer's ground
+    # truth (its hit points re-projected into the next camera), and the fit the true motion.
+    from mav_ssl.camera import CameraModel, camera_pose
+    from mav_ssl.flow import derotate, fit_planar_flow, integrate_rates
+    from mav_ssl.sim.flight import make_flight
+    from mav_ssl.sim.render import Renderer
+    from mav_ssl.sim.scenario import load_scenario
+
+    cam = CameraModel.default()
+    scenario = load_scenario("flat_grass")
+    plane = scenario.ground_plane
+    renderer = Renderer(scenario, cam, rng=0)
+    flight = make_flight("lateral", height_m=3.0, speed_m_s=1.5, heading_deg=30.0, duration_s=0.3, fps=30.0,
+                         scenario_plane=plane, rng=1)
+    tracker = CornerTracker()
+    prev = None
+    n_checked = 0
+    for i, t in enumerate(flight.t_s):
+        R, c = camera_pose(flight.p_ned[i], flight.R_ned_body[i], cam)
+        frame = renderer.render(R, c)
+        tracks = tracker.update(frame.gray, float(t))
+        if prev is None:
+            assert tracks.reason == "first frame"
+            prev = (R, c, frame)
+            continue
+        R0, c0, frame0 = prev
+        prev = (R, c, frame)
+        assert tracks.valid and tracks.n_tracks >= 100
+        P = _bilinear(frame0.points_ned.astype(np.float64), tracks.points0_px.astype(np.float64))
+        uv1, in_front = cam.project_ned(P, R, c)
+        err = np.linalg.norm(tracks.points1_px - uv1, axis=1)
+        assert np.median(err) < 0.08 and np.percentile(err, 95) < 0.2
+
+        fit = fit_planar_flow(*_derotated(tracks, flight, cam, derotate, integrate_rates), cam, tracks.dt_s, rng=0)
+        assert fit.valid and fit.roughness_px < 0.1 and fit.n_inliers >= 0.95 * fit.n_corners
+        # Truth in camera 0's frame: velocity over the interval, distance to the plane along the axis.
+        v_cam = R0.T @ ((c - c0) / tracks.dt_s)
+        hit, _ = cam.ground_intersection(np.array([[cam.cx, cam.cy]]), R0, c0, plane)
+        h_axis = float((R0.T @ (hit[0] - c0))[2])
+        np.testing.assert_allclose(fit.ventral_flow_1_s, v_cam[:2] / h_axis, atol=0.01 * np.linalg.norm(v_cam) / h_axis)
+        assert abs(fit.divergence_1_s - 2 * v_cam[2] / h_axis) < 0.02
+        n = R0.T @ plane.normal_ned
+        true_slope = np.arctan([-n[0] / n[2], -n[1] / n[2]])  # Z = h + aX + bY in camera 0
+        assert fit.slope_observable
+        assert np.all(np.abs(fit.slope_rad - true_slope) < np.radians(1.5))
+        n_checked += 1
+    assert n_checked == len(flight.t_s) - 1
+
+
+def _derotated(tracks, flight, cam, derotate, integrate_rates):
+    rot = integrate_rates(flight.imu_t_s, flight.gyro_rad_s, tracks.t0_s, tracks.t1_s)
+    assert rot.valid
+    d = derotate(tracks, rot, cam)
+    assert d.valid
+    return d.points0_px, d.flow_px

@@ -24,10 +24,19 @@ import numpy as np
 
 from ..camera import CameraModel
 from ..geometry import R_to_euler, so3_log
-from .gyro import RotationEstimate
+from .gyro import GyroBuffer, RotationEstimate, integrate_rates  # re-exported: the design places them here
 from .track import FlowTracks
 
-__all__ = ["DerotatedFlow", "rotation_homography", "camera_rotation", "derotate", "derotate_small_angle"]
+__all__ = [
+    "DerotatedFlow",
+    "rotation_homography",
+    "camera_rotation",
+    "derotate",
+    "derotate_small_angle",
+    "GyroBuffer",
+    "RotationEstimate",
+    "integrate_rates",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,7 +50,8 @@ class DerotatedFlow:
         homography into camera 0's orientation.
     flow_px : (N, 2) float64, ``points1_px - points0_px``: translational flow (px per interval).
     quality : (N,) float32, the tracker's forward-backward error (px), passed through.
-    rotation_rad : (3,) float64, rotation vector of ``R_c0_c1`` in the camera frame (rad).
+    R_c0_c1 : (3, 3) float64, the camera rotation that was removed (camera(t0) <- camera(t1));
+        NaN when invalid. ``rotation_rad`` is its rotation vector (rad, camera frame).
     t0_s, t1_s : frame times (s).
     valid : bool; reason : str, empty when valid.
     """
@@ -50,7 +60,7 @@ class DerotatedFlow:
     points1_px: np.ndarray
     flow_px: np.ndarray
     quality: np.ndarray
-    rotation_rad: np.ndarray
+    R_c0_c1: np.ndarray
     t0_s: float
     t1_s: float
     valid: bool
@@ -64,12 +74,18 @@ class DerotatedFlow:
     def n_tracks(self) -> int:
         return int(len(self.points0_px))
 
+    @property
+    def rotation_rad(self) -> np.ndarray:
+        """(3,) rotation vector of ``R_c0_c1`` (camera frame, rad)."""
+        return so3_log(self.R_c0_c1)
+
     @classmethod
     def invalid(cls, reason: str, tracks: FlowTracks | None = None) -> "DerotatedFlow":
         e2 = np.zeros((0, 2))
         t0 = tracks.t0_s if tracks is not None else float("nan")
         t1 = tracks.t1_s if tracks is not None else float("nan")
-        return cls(e2, e2.copy(), e2.copy(), np.zeros(0, np.float32), np.full(3, np.nan), t0, t1, False, reason)
+        return cls(e2, e2.copy(), e2.copy(), np.zeros(0, np.float32), np.full((3, 3), np.nan), t0, t1, False,
+                   reason)
 
 
 def rotation_homography(K: np.ndarray, R_c0_c1: np.ndarray) -> np.ndarray:
@@ -127,18 +143,21 @@ def derotate(tracks: FlowTracks, R_b0_b1, camera: CameraModel) -> DerotatedFlow:
     if R is None:
         return DerotatedFlow.invalid(reason, tracks)
     R_c0_c1 = camera_rotation(R, camera.R_body_cam)
-    p0 = camera.undistort_points(tracks.points0_px)
-    p1 = camera.undistort_points(tracks.points1_px)
-    H = rotation_homography(camera.K, R_c0_c1)
-    q = p1 @ H[:, :2].T + H[:, 2]  # (N, 3) homogeneous
-    w = q[:, 2]
-    if np.any(w <= 1e-9):
+    # H = K R K^-1 applied in two steps (normalise, rotate the ray, re-project): the same map as
+    # rotation_homography(), without inverting K and with distortion removed on the way in.
+    xy0 = camera.pixel_to_normalized(tracks.points0_px)
+    xy1 = camera.pixel_to_normalized(tracks.points1_px)
+    ray = xy1 @ R_c0_c1[:, :2].T + R_c0_c1[:, 2]  # (N, 3): R_c0_c1 @ (x1, y1, 1)
+    z = ray[:, 2]
+    if np.any(z <= 1e-9):
         return DerotatedFlow.invalid(
             f"rotation of {np.degrees(np.linalg.norm(so3_log(R_c0_c1))):.0f} deg maps tracks behind the camera",
             tracks)
-    p1r = q[:, :2] / w[:, None]
-    return DerotatedFlow(p0, p1r, p1r - p0, tracks.quality, so3_log(R_c0_c1), tracks.t0_s, tracks.t1_s,
-                         True, "")
+    f = np.array([camera.fx, camera.fy])
+    c = camera.K[:2, 2]
+    p0 = xy0 * f + c
+    p1r = (ray[:, :2] / z[:, None]) * f + c
+    return DerotatedFlow(p0, p1r, p1r - p0, tracks.quality, R_c0_c1, tracks.t0_s, tracks.t1_s, True, "")
 
 
 def derotate_small_angle(tracks: FlowTracks, R_b0_b1, camera: CameraModel) -> DerotatedFlow:
@@ -162,5 +181,5 @@ def derotate_small_angle(tracks: FlowTracks, R_b0_b1, camera: CameraModel) -> De
     rot_flow = np.array([-(camera.width_px / hfov) * theta_c[1], (camera.height_px / vfov) * theta_c[0]])
     p0 = camera.undistort_points(tracks.points0_px)
     p1 = camera.undistort_points(tracks.points1_px) - rot_flow
-    return DerotatedFlow(p0, p1, p1 - p0, tracks.quality, so3_log(camera_rotation(R, camera.R_body_cam)),
+    return DerotatedFlow(p0, p1, p1 - p0, tracks.quality, camera_rotation(R, camera.R_body_cam),
                          tracks.t0_s, tracks.t1_s, True, "")

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
+import math
 
-from ..geometry import so3_exp
+import numpy as np
 
 __all__ = ["RotationEstimate", "integrate_rates", "GyroBuffer"]
 
@@ -57,23 +57,49 @@ def _invalid(t0_s, t1_s, reason: str) -> RotationEstimate:
     return RotationEstimate(np.eye(3), float(t0_s), float(t1_s), 0, False, reason)
 
 
+def _lerp_rows(t: np.ndarray, w: np.ndarray, tq: float) -> np.ndarray:
+    """Rates linearly interpolated at ``tq`` (held constant beyond the ends, like np.interp)."""
+    i = int(np.searchsorted(t, tq, side="right"))
+    if i <= 0:
+        return w[0]
+    if i >= len(t):
+        return w[-1]
+    frac = (tq - t[i - 1]) / (t[i] - t[i - 1])
+    return w[i - 1] + frac * (w[i] - w[i - 1])
+
+
 def _integrate_sorted(t: np.ndarray, w: np.ndarray, t0: float, t1: float) -> np.ndarray:
     """Product of Magnus steps over knots [t0, samples in (t0, t1), t1]; t increasing, finite."""
     i0 = np.searchsorted(t, t0, side="right")
     i1 = np.searchsorted(t, t1, side="left")
-    # np.interp holds the end values outside [t[0], t[-1]]: the caller limits how far that goes.
-    w0 = np.array([np.interp(t0, t, w[:, k]) for k in range(3)])
-    w1 = np.array([np.interp(t1, t, w[:, k]) for k in range(3)])
     tk = np.concatenate([[t0], t[i0:i1], [t1]])
-    wk = np.concatenate([w0[None], w[i0:i1], w1[None]], axis=0)
+    wk = np.concatenate([_lerp_rows(t, w, t0)[None], w[i0:i1], _lerp_rows(t, w, t1)[None]], axis=0)
     h = np.diff(tk)[:, None]
     wa, wb = wk[:-1], wk[1:]
-    theta = h * (wa + wb) / 2.0 + (h**2 / 12.0) * np.cross(wa, wb)
-    steps = so3_exp(theta)  # (S, 3, 3), batched Rodrigues
-    R = steps[0]
-    for Rk in steps[1:]:  # one 3x3 product per gyro sample in the interval, not per pixel
-        R = R @ Rk
-    return R
+    cross = np.stack([wa[:, 1] * wb[:, 2] - wa[:, 2] * wb[:, 1],
+                      wa[:, 2] * wb[:, 0] - wa[:, 0] * wb[:, 2],
+                      wa[:, 0] * wb[:, 1] - wa[:, 1] * wb[:, 0]], axis=1)
+    theta = h * (wa + wb) / 2.0 + (h * h / 12.0) * cross
+    # Compose the steps as unit quaternions, in time order (R = R_1 R_2 ... R_S). A loop over
+    # the handful of gyro samples in one frame interval, on Python floats: cheaper than numpy's
+    # per-call overhead on 3-vectors, and not a loop over pixels or corners.
+    qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+    for tx, ty, tz in theta.tolist():
+        ang = math.sqrt(tx * tx + ty * ty + tz * tz)
+        c = math.cos(0.5 * ang)
+        s = 0.5 - ang * ang / 48.0 if ang < 1e-4 else math.sin(0.5 * ang) / ang  # sin(ang/2)/ang
+        bx, by, bz = s * tx, s * ty, s * tz
+        qw, qx, qy, qz = (qw * c - qx * bx - qy * by - qz * bz,
+                          qw * bx + qx * c + qy * bz - qz * by,
+                          qw * by - qx * bz + qy * c + qz * bx,
+                          qw * bz + qx * by - qy * bx + qz * c)
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    return np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+        [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+        [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)],
+    ])
 
 
 def integrate_rates(
@@ -116,14 +142,13 @@ def integrate_rates(
         return _invalid(t0, t1, f"interval runs backwards: t1_s={t1} < t0_s={t0}")
     if len(t) == 0:
         return _invalid(t0, t1, "no gyro samples")
-    if not np.all(np.isfinite(t)):
-        return _invalid(t0, t1, "non-finite gyro sample times")
-    if np.any(np.diff(t) <= 0):
-        return _invalid(t0, t1, "gyro sample times do not increase")
+    # One comparison checks both order and finiteness of the times (NaN compares False).
+    if not np.all(t[1:] > t[:-1]) or not np.isfinite(t[0]) or not np.isfinite(t[-1]):
+        return _invalid(t0, t1, "gyro sample times are not finite and increasing")
     # Only the samples that shape the interval matter (the neighbours of its ends included): a bad
     # rate sample elsewhere in the buffer does not invalidate this interval.
-    lo = max(np.searchsorted(t, t0, side="right") - 1, 0)
-    hi = min(np.searchsorted(t, t1, side="left") + 1, len(t))
+    lo = max(int(np.searchsorted(t, t0, side="right")) - 1, 0)
+    hi = min(int(np.searchsorted(t, t1, side="left")) + 1, len(t))
     t, w = t[lo:hi], w[lo:hi]
     if not np.all(np.isfinite(w)):
         return _invalid(t0, t1, "non-finite gyro rates in the interval")
@@ -134,7 +159,7 @@ def integrate_rates(
             f"(margin {max_extrapolation_s:g} s)")
     if t1 == t0:
         return RotationEstimate(np.eye(3), t0, t1, 0, True, "")
-    n_inside = int(np.count_nonzero((t > t0) & (t < t1)))
+    n_inside = int(np.searchsorted(t, t1, side="left") - np.searchsorted(t, t0, side="right"))
     return RotationEstimate(_integrate_sorted(t, w, t0, t1), t0, t1, n_inside + 2, True, "")
 
 
@@ -211,8 +236,7 @@ class GyroBuffer:
         t = self.t_s
         if not len(t) or not (t[0] - self.max_extrapolation_s <= t_s <= t[-1] + self.max_extrapolation_s):
             return np.full(3, np.nan)
-        w = self.rates_rad_s
-        return np.array([np.interp(t_s, t, w[:, k]) for k in range(3)])
+        return _lerp_rows(t, self.rates_rad_s, float(t_s)).copy()
 
     def integrate(self, t0_s: float, t1_s: float) -> RotationEstimate:
         """Rotation ``R_b0_b1`` between two (frame) times; see :func:`integrate_rates`."""

@@ -127,41 +127,82 @@ class FlowFit:
 
 
 def _designs(x: np.ndarray, y: np.ndarray, model: str) -> tuple[np.ndarray, np.ndarray]:
-    one = np.ones_like(x)
-    if model == "linear":
-        phi = np.stack([one, x, y], axis=-1)
-        return phi, phi
-    return np.stack([one, x, y, x * x, x * y], axis=-1), np.stack([one, x, y, y * y, x * y], axis=-1)
+    """Design matrices (N, k) of u and v: [1, x, y(, x², xy)] and [1, x, y(, y², xy)]."""
+    k = MODELS[model]
+    phi_u = np.empty((len(x), k))
+    phi_u[:, 0] = 1.0
+    phi_u[:, 1] = x
+    phi_u[:, 2] = y
+    if k == 3:
+        return phi_u, phi_u
+    phi_u[:, 4] = x * y
+    phi_v = phi_u.copy()
+    phi_u[:, 3] = x * x
+    phi_v[:, 3] = y * y
+    return phi_u, phi_v
+
+
+def _solve_linear_samples(xs, ys, fus, fvs, min_ratio: float):
+    """Minimal 3-corner solutions of u, v = p·[1, x, y] for (H, 3) samples, in closed form.
+
+    Cramer's rule on the rows (1, x_i, y_i); the guard is the Hadamard ratio of that 3x3 matrix
+    (as :func:`_hadamard_ratio`), computed without LAPACK. Returns ``(Pu, Pv, ok)``, (H, 3) each
+    and (H,) bool; rows where ``ok`` is False are not meaningful.
+    """
+    dx1, dx2 = xs[:, 1] - xs[:, 0], xs[:, 2] - xs[:, 0]
+    dy1, dy2 = ys[:, 1] - ys[:, 0], ys[:, 2] - ys[:, 0]
+    det = dx1 * dy2 - dx2 * dy1  # = det [[1, x, y]] (twice the triangle's signed area)
+    col = np.sqrt(3.0 * np.einsum("hi,hi->h", xs, xs) * np.einsum("hi,hi->h", ys, ys))
+    ok = np.abs(det) >= min_ratio * col
+    inv = 1.0 / np.where(ok, det, 1.0)
+    out = []
+    for f in (fus, fvs):
+        df1, df2 = f[:, 1] - f[:, 0], f[:, 2] - f[:, 0]
+        p1 = (df1 * dy2 - df2 * dy1) * inv
+        p2 = (dx1 * df2 - dx2 * df1) * inv
+        out.append(np.stack([f[:, 0] - p1 * xs[:, 0] - p2 * ys[:, 0], p1, p2], axis=1))
+    return out[0], out[1], ok
 
 
 def _hadamard_ratio(A: np.ndarray) -> np.ndarray:
-    """|det A| / Π_j ||A[:, j]|| for (..., k, k) arrays: 1 for orthogonal columns, 0 if singular."""
-    norms = np.prod(np.linalg.norm(A, axis=-2), axis=-1)
+    """|det A| / Π_j ||A[:, j]|| for (H, k, k) arrays: 1 for orthogonal columns, 0 if singular."""
+    norms = np.prod(np.sqrt(np.einsum("hij,hij->hj", A, A)), axis=-1)
     return np.abs(np.linalg.det(A)) / np.where(norms > 0, norms, np.inf)
 
 
-def _well_conditioned(phi: np.ndarray, min_ratio: float) -> bool:
-    """Full column rank with singular-value ratio >= min_ratio after scaling columns to unit norm."""
+def _ls_fit(phi: np.ndarray, F: np.ndarray, min_ratio: float):
+    """Least squares of ``F`` (N, m) on ``phi`` (N, k), with the rank-deficiency guard.
+
+    Normal equations on the column-normalised Gram matrix ``G`` (unit diagonal). The guard is on
+    its inverse's diagonal, the variance inflation factors ``1 / (1 - R_j²)``: a column that is
+    (nearly) a combination of the others has a huge one; we require ``max VIF <= 1 / min_ratio²``
+    (for ``min_ratio = 1e-4``, cond(G) <= ~1e8, where the normal equations still keep ~8 digits).
+
+    Returns ``(params (k, m), std (k,), max_leverage)`` with ``std = sqrt(diag((ΦᵀΦ)⁻¹))`` (per
+    unit noise) and the largest hat-matrix diagonal (1 when a single row spans a direction of the
+    model), or None when the design is rank-deficient.
+    """
     if len(phi) < phi.shape[1]:
-        return False
-    norms = np.linalg.norm(phi, axis=0)
-    if np.any(norms == 0):
-        return False
-    s = np.linalg.svd(phi / norms, compute_uv=False)
-    return bool(s[-1] >= min_ratio * s[0])
+        return None
+    norms = np.sqrt(np.einsum("ij,ij->j", phi, phi))
+    if not np.all(norms > 0):
+        return None
+    phin = phi / norms
+    try:
+        G_inv = np.linalg.inv(phin.T @ phin)
+    except np.linalg.LinAlgError:
+        return None
+    vif = np.diag(G_inv)
+    if not (np.all(np.isfinite(vif)) and vif.max() <= 1.0 / min_ratio**2 and vif.min() > 0):
+        return None
+    params = (G_inv @ (phin.T @ F)) / norms[:, None]
+    std = np.sqrt(vif) / norms
+    leverage = float(np.max(np.einsum("ij,ij->i", phin @ G_inv, phin)))
+    return params, std, leverage
 
 
-def _max_leverage(phi: np.ndarray) -> float:
-    """Largest diagonal element of the hat matrix Φ(ΦᵀΦ)⁻¹Φᵀ: 1 when a row alone spans a direction."""
-    q, _ = np.linalg.qr(phi / np.linalg.norm(phi, axis=0))
-    return float(np.max(np.sum(q * q, axis=1)))
-
-
-def _lstsq(phi: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares parameters and their unscaled standard errors sqrt(diag((ΦᵀΦ)⁻¹))."""
-    p, *_ = np.linalg.lstsq(phi, f, rcond=None)
-    cov = np.linalg.inv(phi.T @ phi)
-    return p, np.sqrt(np.maximum(np.diag(cov), 0.0))
+def _well_conditioned(phi: np.ndarray, min_ratio: float) -> bool:
+    return _ls_fit(phi, np.zeros((len(phi), 1)), min_ratio) is not None
 
 
 def _model_coeffs(theta: np.ndarray, wx: float, wy: float, quadratic: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -188,23 +229,30 @@ def _solve_surface(pu, pv, su, sv, quadratic: bool, max_slope_std: float):
         obs = np.array([pu[1], pu[2], pv[1], pv[2]])
         std = np.array([su[1], su[2], sv[1], sv[2]])
     w = 1.0 / std
-    # Start from the flat-surface solution (the paper's divergence), then Gauss-Newton; for the
-    # linear model the problem is linear and one step is exact.
+    # Start from the flat-surface solution (the paper's divergence), then Gauss-Newton on the
+    # normal equations; for the linear model the problem is linear and one step is exact.
     theta = np.array([0.0, 0.0, 0.5 * (pu[1] + pv[2])])
-    for _ in range(20 if quadratic else 1):
+    cov = None
+    for it in range(20 if quadratic else 1):
         g, J = _model_coeffs(theta, wx, wy, quadratic)
-        step, *_ = np.linalg.lstsq(J * w[:, None], (obs - g) * w, rcond=None)
-        theta = theta + step
-        if np.all(np.abs(step) < 1e-12):
+        JW = J * w[:, None]
+        try:
+            cov = np.linalg.inv(JW.T @ JW)
+        except np.linalg.LinAlgError:  # exactly singular: no ventral flow (nor descent)
+            cov = None
             break
-    _, J = _model_coeffs(theta, wx, wy, quadratic)
-    JW = J * w[:, None]
-    info = JW.T @ JW
-    try:
-        cov = np.linalg.inv(info)
-        ab_std = np.sqrt(np.maximum(np.diag(cov)[:2], 0.0))
-    except np.linalg.LinAlgError:
-        ab_std = np.full(2, np.inf)
+        step = cov @ (JW.T @ ((obs - g) * w))
+        theta = theta + step
+        if np.all(np.abs(step) < 1e-13):
+            break
+    if cov is not None and quadratic:
+        _, J = _model_coeffs(theta, wx, wy, quadratic)
+        JW = J * w[:, None]
+        try:
+            cov = np.linalg.inv(JW.T @ JW)
+        except np.linalg.LinAlgError:
+            cov = None
+    ab_std = np.full(2, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov)[:2], 0.0))
     # Slope standard error in angle: d(atan a) = da / (1 + a²).
     slope_std = ab_std / (1.0 + theta[:2] ** 2)
     observable = bool(np.all(np.isfinite(slope_std)) and np.all(slope_std <= max_slope_std))
@@ -284,8 +332,8 @@ def fit_planar_flow(
     dt = float(dt_s)
     if not (np.isfinite(dt) and dt > 0):
         return FlowFit.invalid(f"bad frame interval dt_s={dt_s}", model, n, dt)
-    bad = ~(np.isfinite(pts).all(axis=1) & np.isfinite(flow).all(axis=1))
-    if bad.any():
+    if not (np.isfinite(pts).all() and np.isfinite(flow).all()):
+        bad = ~(np.isfinite(pts).all(axis=1) & np.isfinite(flow).all(axis=1))
         return FlowFit.invalid(f"non-finite points or flow in {int(bad.sum())} of {n} corners", model, n, dt)
     if n < min_corners:
         return FlowFit.invalid(f"too few corners: {n} < {min_corners}", model, n, dt)
@@ -296,23 +344,43 @@ def fit_planar_flow(
     fu = flow[:, 0] / fx
     fv = flow[:, 1] / fy
     phi_u, phi_v = _designs(x, y, model)
-    if not (_well_conditioned(phi_u, min_sample_conditioning) and _well_conditioned(phi_v, min_sample_conditioning)):
-        return FlowFit.invalid(f"degenerate corner layout (collinear or repeated corners) for the {model} model",
-                               model, n, dt)
+    linear = model == "linear"  # then phi_u is phi_v: one design, u and v as two right-hand sides
+
+    def degenerate_layout() -> bool:
+        return not (_well_conditioned(phi_u, min_sample_conditioning)
+                    and (linear or _well_conditioned(phi_v, min_sample_conditioning)))
+
+    layout_reason = f"degenerate corner layout (collinear or repeated corners) for the {model} model"
 
     # --- hypotheses: one minimal sample gives both pu and pv ---------------------------------
     rng = np.random.default_rng(rng)
     idx = rng.integers(0, n, size=(int(n_iterations), k))  # repeats are caught by the guard below
-    Au, Av = phi_u[idx], phi_v[idx]  # (H, k, k)
-    ok = (_hadamard_ratio(Au) >= min_sample_conditioning) & (_hadamard_ratio(Av) >= min_sample_conditioning)
+    if linear:
+        Pu, Pv, ok = _solve_linear_samples(x[idx], y[idx], fu[idx], fv[idx], min_sample_conditioning)
+    else:
+        Au, Av = phi_u[idx], phi_v[idx]  # (H, k, k)
+        ok = (_hadamard_ratio(Au) >= min_sample_conditioning) & (_hadamard_ratio(Av) >= min_sample_conditioning)
     if not ok.any():
+        if degenerate_layout():
+            return FlowFit.invalid(layout_reason, model, n, dt)
         return FlowFit.invalid(f"no well-conditioned minimal sample in {n_iterations} draws", model, n, dt)
-    idx, Au, Av = idx[ok], Au[ok], Av[ok]
-    Pu = np.linalg.solve(Au, fu[idx][..., None])[..., 0]  # (H, k)
-    Pv = np.linalg.solve(Av, fv[idx][..., None])[..., 0]
-    ru = (fu[None, :] - Pu @ phi_u.T) * fx  # (H, N), px
-    rv = (fv[None, :] - Pv @ phi_v.T) * fy
-    r2 = ru * ru + rv * rv
+    idx = idx[ok]
+    if linear:
+        Pu, Pv = Pu[ok], Pv[ok]
+    else:
+        Pu = np.linalg.solve(Au[ok], fu[idx][..., None])[..., 0]  # (H, k)
+        Pv = np.linalg.solve(Av[ok], fv[idx][..., None])[..., 0]
+    # Residuals (H, N) in px, by broadcasting over the k basis functions (cheaper than a tiny
+    # matmul here).
+    ru = fu[None, :] - Pu[:, :1]
+    rv = fv[None, :] - Pv[:, :1]
+    for j in range(1, k):
+        ru -= Pu[:, j : j + 1] * phi_u[None, :, j]
+        rv -= Pv[:, j : j + 1] * phi_v[None, :, j]
+    ru *= fx
+    rv *= fy
+    r2 = ru * ru
+    r2 += rv * rv
     T2 = float(threshold_px) ** 2
     score = np.minimum(r2, T2).sum(axis=1)  # MSAC
     best = int(np.argmin(score))
@@ -323,18 +391,27 @@ def fit_planar_flow(
         n_in = int(inliers.sum())
         if n_in < k + 1:
             return FlowFit.invalid(f"no consensus: the best of {len(idx)} samples has {n_in} inliers", model, n, dt)
-        if not (_well_conditioned(phi_u[inliers], min_sample_conditioning)
-                and _well_conditioned(phi_v[inliers], min_sample_conditioning)):
+        if linear:
+            fit_uv = _ls_fit(phi_u[inliers], np.stack([fu[inliers], fv[inliers]], axis=1), min_sample_conditioning)
+            fits = None if fit_uv is None else ((fit_uv[0][:, 0], fit_uv[1], fit_uv[2]),
+                                                (fit_uv[0][:, 1], fit_uv[1], fit_uv[2]))
+        else:
+            fu_fit = _ls_fit(phi_u[inliers], fu[inliers, None], min_sample_conditioning)
+            fv_fit = _ls_fit(phi_v[inliers], fv[inliers, None], min_sample_conditioning)
+            fits = None if fu_fit is None or fv_fit is None else (
+                (fu_fit[0][:, 0], fu_fit[1], fu_fit[2]), (fv_fit[0][:, 0], fv_fit[1], fv_fit[2]))
+        if fits is None:
+            if degenerate_layout():
+                return FlowFit.invalid(layout_reason, model, n, dt)
             return FlowFit.invalid(
                 f"rank-deficient inlier set: {n_in} inliers do not determine the {model} model", model, n, dt)
-        if max(_max_leverage(phi_u[inliers]), _max_leverage(phi_v[inliers])) > max_leverage:
+        (pu, su, lev_u), (pv, sv, lev_v) = fits
+        if max(lev_u, lev_v) > max_leverage:
             # One corner alone spans a direction of the model (e.g. collinear inliers plus one
             # outlier that the sample happened to include): that direction is not measured.
             return FlowFit.invalid(
                 f"rank-deficient inlier set: without its most influential corner the {n_in} inliers "
                 f"do not determine the {model} model", model, n, dt)
-        pu, su = _lstsq(phi_u[inliers], fu[inliers])
-        pv, sv = _lstsq(phi_v[inliers], fv[inliers])
         # Residuals of ALL corners with the refit parameters (not those of any sample).
         res_u = (fu - phi_u @ pu) * fx
         res_v = (fv - phi_v @ pv) * fy

@@ -144,8 +144,9 @@ def bucket_corners(points_px: np.ndarray, scores: np.ndarray, image_size: tuple[
         return np.zeros(0, np.intp)
     w, h = image_size
     gx, gy = grid
-    cx = np.clip((points_px[:, 0] * gx / w).astype(np.intp), 0, gx - 1)
-    cy = np.clip((points_px[:, 1] * gy / h).astype(np.intp), 0, gy - 1)
+    # Points are inside the image (>= 0), so only the upper edge needs clamping.
+    cx = np.minimum((points_px[:, 0] * (gx / w)).astype(np.intp), gx - 1)
+    cy = np.minimum((points_px[:, 1] * (gy / h)).astype(np.intp), gy - 1)
     cell = cy * gx + cx
     neg = -np.asarray(scores, dtype=np.float64)
     order = np.lexsort((neg, cell))
@@ -360,8 +361,8 @@ class CornerTracker:
         # steps by one grey level per frame; this converges faster and cannot oscillate wildly).
         ratio = max(n_raw, 1) / target
         step = 1.0 if 0.8 <= ratio <= 1.25 else ratio ** self.adapt_gain  # dead band: no chatter
-        self.threshold_ = float(np.clip(self.threshold_ * np.clip(step, 0.7, 1.4),
-                                        self.min_threshold, self.max_threshold))
+        step = min(max(step, 0.7), 1.4)
+        self.threshold_ = float(min(max(self.threshold_ * step, self.min_threshold), self.max_threshold))
         if n_raw_min < self.min_corners:
             return self._bad(
                 f"textureless frame: {n_raw_min} FAST corners at threshold {self.min_threshold:g} "
