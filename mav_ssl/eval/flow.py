@@ -26,6 +26,7 @@ SPEEDS_M_S = (0.3, 1.0, 2.0, 3.0)
 COVER_MIN = 0.05  # "obstacles cover > 5 % of the view"
 MEASURABLE_HEIGHT_FRAC = 0.15  # obstacle at least 15 % of the flight height ...
 MEASURABLE_FLOW_PX = 1.0  # ... and ground flow of at least 1 px/frame
+CLEARANCE_FRAC = 0.7  # flights keep obstacles taller than 0.7·h out of view
 
 
 @dataclass(frozen=True)
@@ -127,19 +128,40 @@ def _auc(labels, scores):
     return float(roc_auc_score(labels, scores))
 
 
-def _obstacle_flights(scenario, height, speed, n, duration_s, fps, rng, make_flight):
-    """Flights whose track passes over a random obstacle mid-way, offset sideways by a random amount."""
+def _obstacle_flights(scenario, camera, height, speed, n, duration_s, fps, rng, make_flight):
+    """Flights whose track passes over a random obstacle mid-way, offset sideways by a random amount.
+
+    A multicopter at height h does not fly into an obstacle as tall as itself: tracks that would bring
+    an obstacle taller than ``CLEARANCE_FRAC``·h into the view are redrawn.
+    """
+    obstacles = list(scenario.obstacles)
+    low = [o for o in obstacles if o.height_m <= CLEARANCE_FRAC * height]
+    tall = [o for o in obstacles if o.height_m > CLEARANCE_FRAC * height]
+    tall_ne = np.array([[o.north_m, o.east_m] for o in tall]).reshape(-1, 2)
+    tall_r = np.array([_footprint_radius(o) for o in tall])
+    half_diag = height * np.hypot(camera.width_px / 2, camera.height_px / 2) / camera.fx
     flights = []
-    obstacles = [o for o in scenario.obstacles]
-    for _ in range(n):
-        ob = obstacles[rng.integers(len(obstacles))]
+    while len(flights) < n and low:
+        ob = low[rng.integers(len(low))]
         heading = rng.uniform(0, 360)
         d = np.array([np.cos(np.radians(heading)), np.sin(np.radians(heading))])
         side = np.array([-d[1], d[0]]) * rng.uniform(-0.45, 0.45) * height
         start = np.array([ob.north_m, ob.east_m]) - d * speed * duration_s / 2 + side
+        if len(tall):
+            # distance of each tall obstacle from the flown segment
+            s = np.clip((tall_ne - start) @ d, 0.0, speed * duration_s)
+            dist = np.linalg.norm(tall_ne - (start + s[:, None] * d), axis=1)
+            if np.any(dist < half_diag + tall_r + 0.5):
+                continue
         flights.append(make_flight("lateral", height_m=height, speed_m_s=speed, heading_deg=heading,
                                    duration_s=duration_s, fps=fps, start_ne_m=tuple(start), rng=rng))
     return flights
+
+
+def _footprint_radius(obstacle) -> float:
+    if hasattr(obstacle, "radius_m"):
+        return float(obstacle.radius_m)
+    return 0.5 * float(np.hypot(*obstacle.size_m))
 
 
 def add_arguments(parser) -> None:
@@ -177,7 +199,7 @@ def run(args) -> dict:
         for v in speeds:
             jobs.append((h, v, flat, make_flight("lateral", height_m=h, speed_m_s=v, heading_deg=rng.uniform(0, 360),
                                                  duration_s=duration, fps=fps, rng=rng)))
-            for f in _obstacle_flights(field.scenario, h, v, per_cond, duration, fps, rng, make_flight):
+            for f in _obstacle_flights(field.scenario, camera, h, v, per_cond, duration, fps, rng, make_flight):
                 jobs.append((h, v, field, f))
     by_cond: dict = {}
     for h, v, renderer, flight in progress(jobs, label="obstacle flights"):
