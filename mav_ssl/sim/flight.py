@@ -162,7 +162,8 @@ def make_flight(
         t = 0), ``"descent"`` (down at ``descent_m_s`` with a lateral drift of ``speed_m_s``, default
         0.1 m/s if zero, along ``heading_deg``), ``"hover"`` (fixed position, wobble only) or
         ``"hover_rotation"`` (fixed position, pure roll/pitch/yaw oscillations of ±``rotation_deg``
-        at 0.3–1.5 Hz, no wobble or tilt from acceleration).
+        (plus a quarter of that at a second frequency) at 0.3–1.5 Hz; no wobble, no tilt from
+        acceleration).
     height_m : height of the body origin at t = 0 above the ground under ``start_ne_m``; the flight
         then keeps its altitude (lateral) or descends from it.
     duration_s, fps : frames at ``t = k / fps`` for ``k = 0 .. round(duration_s·fps)``.
@@ -216,8 +217,10 @@ def make_flight(
     if kind == "hover_rotation":
         wobble = _Sines(np.zeros((3, 1)), np.ones((3, 1)), np.zeros((3, 1)))
         yaw_s = _Sines(np.zeros((1, 1)), np.ones((1, 1)), np.zeros((1, 1)))
-        # Roll, pitch, yaw: two sinusoids each, 0.3-1.5 Hz, amplitudes adding to rotation_deg.
-        rot_sines = _wobble_sines(rng, 3, np.radians(rotation_deg), 0.3, 1.5, k=2, as_position=False)
+        # Roll, pitch, yaw: one sinusoid of ±rotation_deg each plus one of a quarter of that, at
+        # independent frequencies in 0.3-1.5 Hz and random phases.
+        amp = np.radians(rotation_deg) * np.array([[1.0, 0.25]] * 3)
+        rot_sines = _Sines(amp, 2 * np.pi * rng.uniform(0.3, 1.5, (3, 2)), rng.uniform(0, 2 * np.pi, (3, 2)))
     else:
         # Horizontal wobble in N and E, and a little altitude wobble (two ±1 cm sinusoids at 0.2-0.5 Hz).
         wh = _wobble_sines(rng, 2, wob_rad, 0.3, 3.0)

@@ -348,7 +348,7 @@ class Renderer:
 
         # Height above ground = hit altitude − ground altitude at the hit's north/east, evaluated
         # relative to the camera so that float32 keeps millimetres far from the origin.
-        slope_n, slope_e = -n[0] / n[2], -n[1] / n[2]  # ground altitude rise per m north / east
+        slope_n, slope_e = n[0] / n[2], n[1] / n[2]  # ground altitude rise per m north / east
         cam_hag = float(-c[2] - plane.altitude_at(c[0], c[1]))
         hag = np.float32(cam_hag) - pD - np.float32(slope_n) * pN - np.float32(slope_e) * pE
         points = cv2.merge([pN + np.float32(c[0]), pE + np.float32(c[1]), pD + np.float32(c[2])])
@@ -396,18 +396,25 @@ class Renderer:
         return out
 
     def _lod(self, depth, nd_abs, norm, inv_scale):
-        """log2 of the pixel footprint in texture pixels (any shape; ``inv_scale`` scalar or array).
+        """Mip level for each pixel: log2 of its footprint in texture pixels, minus one.
 
         A pixel spans about ``1/(f·|d|)`` rad across its ray ``d = (x, y, 1)``; at range ``t·|d|`` and
         incidence cos ``|n·d|/|d|`` on the surface that is ``t·|d| / (f·|n·d|)`` metres along the
         stretched direction (the larger of the two footprint axes, as GPUs choose it).
+        The −1: a ``cv2.pyrDown`` level (5-tap Gaussian) is about as smooth as a box twice its
+        texel size, so one level finer than the footprint is what a sensor pixel integrating
+        its area sees (tests/test_render.py: correlation with the area average 0.99 with the
+        bias, 0.86-0.89 without; point sampling 0.65-0.9).
         """
         fp = depth * norm
         fp *= self._inv_f * inv_scale
         fp /= np.maximum(nd_abs, np.float32(1e-6))
         np.maximum(fp, np.float32(1e-6), out=fp)
-        # cv2.log is ~4x faster than np.log2 here; it takes a 2-D view.
-        return (cv2.log(fp.reshape(fp.shape[0], -1) if fp.ndim != 1 else fp.reshape(-1, 1)) * np.float32(1.0 / np.log(2.0))).reshape(fp.shape)
+        # cv2.log is ~4x faster than np.log2 here; it wants a 2-D view.
+        flat2d = fp.reshape(fp.shape[0], -1) if fp.ndim != 1 else fp.reshape(-1, 1)
+        lod = cv2.log(flat2d).reshape(fp.shape) * np.float32(1.0 / np.log(2.0))
+        lod -= np.float32(1.0)
+        return lod
 
     def _shade(self, normal_dot_sun):
         li = self.scenario.lighting

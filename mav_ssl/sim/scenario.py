@@ -153,11 +153,17 @@ class Scenario:
 class _Fields:
     """Typed access to one TOML table that remembers which keys were used, for clear errors."""
 
-    def __init__(self, table: Any, where: str, base_dir: Path):
+    def __init__(self, table: Any, where: str, base_dir: Path, allowed: tuple[str, ...]):
         if not isinstance(table, dict):
             raise ValueError(f"{where}: expected a table, got {type(table).__name__} {table!r}")
         self.table, self.where, self.base_dir = table, where, base_dir
         self.used: set[str] = set()
+        # Unknown keys first: a misspelt key would otherwise surface as a "missing" one.
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            raise ValueError(
+                f"{where}: unknown key(s) {', '.join(repr(k) for k in unknown)}; allowed: {', '.join(allowed)}"
+            )
 
     def _get(self, key: str, default: Any, required: bool) -> Any:
         self.used.add(key)
@@ -210,12 +216,19 @@ class _Fields:
         return path
 
     def check_unknown(self) -> None:
-        unknown = sorted(set(self.table) - self.used)
-        if unknown:
-            raise ValueError(
-                f"{self.where}: unknown key(s) {', '.join(repr(k) for k in unknown)}; "
-                f"allowed: {', '.join(sorted(self.used))}"
-            )
+        """Programming check: every allowed key was read by the parser."""
+        assert set(self.table) <= self.used, (self.where, set(self.table) - self.used)
+
+
+_GROUND_KEYS = ("texture", "scale_m_px", "tint_bgr", "slope_north", "slope_east", "altitude_m")
+_PATCH_KEYS = ("texture", "scale_m_px", "north_m", "east_m", "tint_bgr")
+_COMMON_OBSTACLE_KEYS = ("type", "north_m", "east_m", "height_m", "base_m", "texture", "scale_m_px", "tint_bgr")
+_OBSTACLE_KEYS = {
+    "box": _COMMON_OBSTACLE_KEYS + ("size_m", "yaw_deg"),
+    "cylinder": _COMMON_OBSTACLE_KEYS + ("radius_m",),
+}
+_LIGHTING_KEYS = ("gain", "ambient", "sun_elevation_deg", "sun_azimuth_deg", "noise_std", "background_bgr")
+_TOP_KEYS = ("name", "description", "ground", "patches", "obstacles", "lighting")
 
 
 def _ground(t: _Fields) -> GroundSpec:
@@ -243,8 +256,12 @@ def _patch(t: _Fields) -> Patch:
     return p
 
 
-def _obstacle(t: _Fields) -> Obstacle:
-    kind = t.string("type", required=True)
+def _obstacle(table: Any, where: str, base_dir: Path) -> Obstacle:
+    kind = table.get("type") if isinstance(table, dict) else None
+    if not isinstance(kind, str) or kind not in _OBSTACLE_KEYS:
+        raise ValueError(f"{where}.type: expected 'box' or 'cylinder', got {kind!r}")
+    t = _Fields(table, where, base_dir, _OBSTACLE_KEYS[kind])
+    t.string("type", required=True)
     common = dict(
         north_m=t.number("north_m", required=True),
         east_m=t.number("east_m", required=True),
@@ -262,10 +279,8 @@ def _obstacle(t: _Fields) -> Obstacle:
             yaw_deg=t.number("yaw_deg", 0.0),
             **common,
         )
-    elif kind == "cylinder":
-        ob = Cylinder(radius_m=t.number("radius_m", required=True, lo=0.0, lo_open=True), **common)
     else:
-        raise ValueError(f"{t.where}.type: expected 'box' or 'cylinder', got {kind!r}")
+        ob = Cylinder(radius_m=t.number("radius_m", required=True, lo=0.0, lo_open=True), **common)
     t.check_unknown()
     return ob
 
@@ -298,19 +313,19 @@ def parse_scenario(data: dict, base_dir: Path | str, *, source_path: Path | None
     Raises ``ValueError`` naming the offending key on malformed input, ``FileNotFoundError`` for a
     missing texture.
     """
-    top = _Fields(data, where, Path(base_dir))
+    top = _Fields(data, where, Path(base_dir), _TOP_KEYS)
     name = top.string("name", required=True)
     description = top.string("description", "")
-    ground = _ground(_Fields(top._get("ground", None, True), f"{where}: ground", top.base_dir))
+    ground = _ground(_Fields(top._get("ground", None, True), f"{where}: ground", top.base_dir, _GROUND_KEYS))
     patches = tuple(
-        _patch(_Fields(p, f"{where}: patches[{i}]", top.base_dir))
+        _patch(_Fields(p, f"{where}: patches[{i}]", top.base_dir, _PATCH_KEYS))
         for i, p in enumerate(_table_list(top._get("patches", [], False), f"{where}: patches"))
     )
     obstacles = tuple(
-        _obstacle(_Fields(o, f"{where}: obstacles[{i}]", top.base_dir))
+        _obstacle(o, f"{where}: obstacles[{i}]", top.base_dir)
         for i, o in enumerate(_table_list(top._get("obstacles", [], False), f"{where}: obstacles"))
     )
-    lighting = _lighting(_Fields(top._get("lighting", {}, False), f"{where}: lighting", top.base_dir))
+    lighting = _lighting(_Fields(top._get("lighting", {}, False), f"{where}: lighting", top.base_dir, _LIGHTING_KEYS))
     top.check_unknown()
     return Scenario(name, description, ground, patches, obstacles, lighting, source_path)
 
