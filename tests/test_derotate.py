@@ -12,6 +12,7 @@ from mav_ssl.flow import (
     derotate_small_angle,
     integrate_rates,
     rotation_homography,
+    rotation_prior_homography,
 )
 from mav_ssl.geometry import euler_to_R, so3_exp, so3_log
 
@@ -207,6 +208,17 @@ def test_rotation_homography_maps_camera1_pixels_to_camera0_orientation():
     p0 = cam.K @ (R @ ray1)
     q = H @ p1
     np.testing.assert_allclose(q[:2] / q[2], p0[:2] / p0[2], atol=1e-12)
+
+
+def test_rotation_prior_predicts_where_pure_rotation_moves_pixels():
+    cam = CameraModel.default()
+    rng = np.random.default_rng(4)
+    R_b0_b1 = so3_exp(np.array([0.1, -0.05, 0.2]))
+    tracks = _tracks(cam, _scene(rng), camera_rotation(R_b0_b1, cam.R_body_cam))
+    H = rotation_prior_homography(R_b0_b1, cam)
+    q = tracks.points0_px @ H[:, :2].T + H[:, 2]
+    np.testing.assert_allclose(q[:, :2] / q[:, 2:], tracks.points1_px, atol=1e-9)
+    assert rotation_prior_homography(RotationEstimate(np.eye(3), 0, 1, 0, False, "x"), cam) is None
 
 
 def test_small_angle_shortcut_is_a_worse_baseline_for_large_rotations():

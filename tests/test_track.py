@@ -82,6 +82,36 @@ def test_flow_of_a_known_warp_is_recovered(texture, motion):
     assert res.quality.dtype == np.float32 and np.all(res.quality <= tr.fb_max_px)
 
 
+def test_prior_homography_recovers_motion_beyond_the_pyramid_reach():
+    # 26 px is beyond what a 1-level pyramid with a 9x9 window captures; a prior (as the gyro
+    # gives for rotation) 2 px off the truth is enough for LK to lock on.
+    img = _texture("gravel.png")
+    M = np.array([[1.0, 0.0, 26.3], [0.0, 1.0, -17.6]])
+    f0, f1 = _warped(img, M0), _warped(img, _compose(M, M0))
+    blind = CornerTracker(max_level=1)
+    blind.update(f0, 0.0)
+    res = blind.update(f1, 0.04)
+    ok = np.linalg.norm(res.flow_px - [26.3, -17.6], axis=1) < 0.3
+    assert ok.sum() < 0.5 * res.n_detected
+    aided = CornerTracker(max_level=1)
+    aided.update(f0, 0.0)
+    prior = np.array([[1.0, 0.0, 24.5], [0.0, 1.0, -16.0], [0.0, 0.0, 1.0]])
+    res = aided.update(f1, 0.04, prior_homography=prior)
+    assert res.valid and res.n_tracks >= 0.8 * res.n_detected  # the rest leave the image
+    err = np.linalg.norm(res.flow_px - [26.3, -17.6], axis=1)
+    assert np.median(err) < 0.05 and np.percentile(err, 95) < 0.12
+
+
+def test_unusable_prior_is_ignored_and_a_misshapen_one_raises():
+    frames = _good_frames(3)
+    tr = CornerTracker()
+    tr.update(frames[0], 0.0)
+    assert tr.update(frames[1], 0.04, prior_homography=np.full((3, 3), np.nan)).valid
+    assert tr.update(frames[2], 0.08, prior_homography=np.zeros((3, 3))).valid
+    with pytest.raises(ValueError, match="prior_homography"):
+        tr.update(frames[2], 0.12, prior_homography=np.eye(2))
+
+
 def test_corners_spread_over_every_grid_cell_within_the_budget():
     for name in ("grass.png", "gravel.png"):
         tr = CornerTracker(max_corners=120, grid=(4, 4))
@@ -262,7 +292,7 @@ def test_rendered_lateral_flight_over_flat_ground_end_to_end():
     # derotate with the flight's gyro and fit: the tracked flow matches the renderer's ground
     # truth (its hit points re-projected into the next camera), and the fit the true motion.
     from mav_ssl.camera import CameraModel, camera_pose
-    from mav_ssl.flow import derotate, fit_planar_flow, integrate_rates
+    from mav_ssl.flow import derotate, fit_planar_flow, integrate_rates, rotation_prior_homography
     from mav_ssl.sim.flight import make_flight
     from mav_ssl.sim.render import Renderer
     from mav_ssl.sim.scenario import load_scenario
@@ -279,7 +309,10 @@ def test_rendered_lateral_flight_over_flat_ground_end_to_end():
     for i, t in enumerate(flight.t_s):
         R, c = camera_pose(flight.p_ned[i], flight.R_ned_body[i], cam)
         frame = renderer.render(R, c)
-        tracks = tracker.update(frame.gray, float(t))
+        # As the loop does: the gyro's rotation since the previous frame is LK's starting point.
+        prior = None if i == 0 else rotation_prior_homography(
+            integrate_rates(flight.imu_t_s, flight.gyro_rad_s, float(flight.t_s[i - 1]), float(t)), cam)
+        tracks = tracker.update(frame.gray, float(t), prior_homography=prior)
         if prev is None:
             assert tracks.reason == "first frame"
             prev = (R, c, frame)

@@ -6,7 +6,14 @@
 ``fit_planar_flow(points_px, flow_px, camera, dt_s, model=...) -> FlowFit`` (ε*, divergence, ...).
 Pure math on numpy arrays: no camera capture, MAVLink or clocks here.
 """
-from .derotate import DerotatedFlow, camera_rotation, derotate, derotate_small_angle, rotation_homography
+from .derotate import (
+    DerotatedFlow,
+    camera_rotation,
+    derotate,
+    derotate_small_angle,
+    rotation_homography,
+    rotation_prior_homography,
+)
 from .gyro import GyroBuffer, RotationEstimate, integrate_rates
 from .planar_fit import MODELS, FlowFit, fit_planar_flow
 from .track import CornerTracker, FlowTracks, bucket_corners, fast_scores
@@ -23,6 +30,7 @@ __all__ = [
     "derotate",
     "derotate_small_angle",
     "rotation_homography",
+    "rotation_prior_homography",
     "camera_rotation",
     "FlowFit",
     "fit_planar_flow",

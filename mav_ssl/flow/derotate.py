@@ -30,6 +30,7 @@ from .track import FlowTracks
 __all__ = [
     "DerotatedFlow",
     "rotation_homography",
+    "rotation_prior_homography",
     "camera_rotation",
     "derotate",
     "derotate_small_angle",
@@ -102,6 +103,20 @@ def rotation_homography(K: np.ndarray, R_c0_c1: np.ndarray) -> np.ndarray:
     """
     K = np.asarray(K, dtype=np.float64)
     return K @ np.asarray(R_c0_c1, dtype=np.float64) @ np.linalg.inv(K)
+
+
+def rotation_prior_homography(R_b0_b1, camera: CameraModel) -> np.ndarray:
+    """Where the rotation alone moves pixels from frame 0 to frame 1: ``K R_c0_c1ᵀ K^-1``.
+
+    The inverse of :func:`rotation_homography`, for :meth:`CornerTracker.update`'s
+    ``prior_homography`` (LK's starting point). It ignores distortion, which is fine for a prior.
+    ``R_b0_b1`` may be a :class:`RotationEstimate`; an invalid one gives None (no prior).
+    """
+    if isinstance(R_b0_b1, RotationEstimate):
+        if not R_b0_b1.valid:
+            return None
+        R_b0_b1 = R_b0_b1.R_b0_b1
+    return rotation_homography(camera.K, camera_rotation(R_b0_b1, camera.R_body_cam).T)
 
 
 def camera_rotation(R_b0_b1: np.ndarray, R_body_cam: np.ndarray) -> np.ndarray:

@@ -158,6 +158,15 @@ def bucket_corners(points_px: np.ndarray, scores: np.ndarray, image_size: tuple[
     return keep[:max_corners]
 
 
+def _apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(N, 1, 2) float32 points mapped by a 3x3 homography (points behind it stay where they are)."""
+    p = pts.reshape(-1, 2).astype(np.float64)
+    q = p @ H[:, :2].T + H[:, 2]
+    w = q[:, 2:3]
+    out = np.where(w > 1e-9, q[:, :2] / np.where(w > 1e-9, w, 1.0), p)
+    return np.ascontiguousarray(out.reshape(-1, 1, 2), dtype=np.float32)
+
+
 class CornerTracker:
     """FAST corners with a budget, tracked by pyramidal Lucas-Kanade with a forward-backward check.
 
@@ -304,7 +313,7 @@ class CornerTracker:
         inside = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
         return pts[inside]
 
-    def update(self, gray: np.ndarray, t_s: float) -> FlowTracks:
+    def update(self, gray: np.ndarray, t_s: float, prior_homography: np.ndarray | None = None) -> FlowTracks:
         """Track the previous accepted frame's corners into ``gray`` (captured at ``t_s``).
 
         Never raises for bad frame data: a bad frame returns ``valid=False`` with a reason and the
@@ -314,7 +323,25 @@ class CornerTracker:
         ----------
         gray : (H, W) uint8 image.
         t_s : capture time (s), increasing from frame to frame.
+        prior_homography : optional (3, 3) homography mapping pixels of the previous frame to
+            where they are expected in this one, typically the gyro-measured rotation
+            (:func:`mav_ssl.flow.derotate.rotation_prior_homography`). It is only LK's starting
+            point, in both directions (forward from ``H p0``, backward from ``H^-1 p1``): with fast
+            rotation the raw displacement can exceed what the pyramid captures, and LK then settles
+            on a wrong but forward-backward consistent match in repetitive texture. A non-finite or
+            singular prior is ignored (the tracker then starts from zero flow).
+
+        Raises
+        ------
+        ValueError if ``prior_homography`` is not (3, 3) (a programming error).
         """
+        H = None
+        if prior_homography is not None:
+            H = np.asarray(prior_homography, dtype=np.float64)
+            if H.shape != (3, 3):
+                raise ValueError(f"prior_homography must be a (3, 3) array, got shape {H.shape}")
+            if not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+                H = None
         reason = self._check_frame(gray)
         try:
             t_s = float(t_s)
@@ -380,22 +407,28 @@ class CornerTracker:
             reason = "re-seeded after a bad frame" if self._had_bad_frame else "first frame"
             result = FlowTracks.invalid(reason, float("nan"), t_s)
         else:
-            result = self._track(self._prev_img, img, t_s)
+            result = self._track(self._prev_img, img, t_s, H)
         self._had_bad_frame = False
         self._prev_img = img
         self._prev_pts, self._prev_t, self._prev_shape = pts, t_s, gray.shape
         return result
 
-    def _track(self, img0: np.ndarray, img1: np.ndarray, t1_s: float) -> FlowTracks:
+    def _track(self, img0: np.ndarray, img1: np.ndarray, t1_s: float, H: np.ndarray | None) -> FlowTracks:
         p0 = self._prev_pts
         t0_s = self._prev_t
         n_det = len(p0)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            img0, img1, p0, None, winSize=self.win_size, maxLevel=self.max_level, criteria=self._criteria)
-        # Backward from scratch, not from p0 as initial guess: a guess at the answer would bias the
-        # check toward passing drifted tracks on repetitive texture.
-        p0b, st0, _ = cv2.calcOpticalFlowPyrLK(
-            img1, img0, p1, None, winSize=self.win_size, maxLevel=self.max_level, criteria=self._criteria)
+        lk = dict(winSize=self.win_size, maxLevel=self.max_level, criteria=self._criteria)
+        if H is None:
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **lk)
+            # Backward from scratch, not from p0 as initial guess: a guess at the answer would bias
+            # the check toward passing drifted tracks on repetitive texture.
+            p0b, st0, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, None, **lk)
+        else:
+            guess1 = _apply_homography(H, p0)
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, guess1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+            # Backward from the prior's inverse image of p1 (not from p0 itself: no bias to pass).
+            guess0 = _apply_homography(np.linalg.inv(H), p1)
+            p0b, st0, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, guess0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
         p0 = p0.reshape(-1, 2)
         p1 = p1.reshape(-1, 2)
         fb = np.linalg.norm(p0b.reshape(-1, 2) - p0, axis=1)
