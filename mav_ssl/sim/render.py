@@ -34,6 +34,10 @@ ID_NOTHING = -2
 
 #: Ray parameters below this are "at the origin" (self-hits of a rangefinder on its own surface).
 _T_MIN = 1e-4
+#: Near plane (camera z, m): obstacle surface closer than this to the camera is not drawn.
+_Z_NEAR = 1e-3
+#: The 12 edges of a bounding box whose corners are [top ring 0-3, bottom ring 4-7].
+_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
 #: How far a standing obstacle reaches below the ground at its lowest footprint corner, so that on
 #: sloped ground no gap shows between the obstacle and the ground.
 _SINK_M = 0.05
@@ -244,6 +248,9 @@ class Renderer:
         # Per column/row extent of the pixels' (undistorted) normalised coordinates, for culling.
         self._col_xmin, self._col_xmax = rays[..., 0].min(0), rays[..., 0].max(0)
         self._row_ymin, self._row_ymax = rays[..., 1].min(1), rays[..., 1].max(1)
+        self._monotonic_rays = all(
+            np.all(np.diff(a) >= 0) for a in (self._col_xmin, self._col_xmax, self._row_ymin, self._row_ymax)
+        )
         # Angular size of a pixel near the axis; the footprint formula below scales it off-axis.
         self._inv_f = np.float32(2.0 / (camera.fx + camera.fy))
         self._solids = _solids(scenario)
@@ -306,10 +313,13 @@ class Renderer:
             depth = np.full((H, W), np.inf, np.float32)
         surf = np.full((H, W), ID_GROUND, np.int16)
 
-        # Obstacles: z-buffer over the screen rectangle each can cover.
+        # Obstacles: z-buffer over the screen rectangle each can cover, nearest first, skipping
+        # any whose nearest possible depth is behind everything already in its rectangle.
         zero = np.float32(0.0)
         any_obstacle = False
-        for sol, sl in self._on_screen(R, c):
+        for sol, sl, z_min in self._on_screen(R, c):
+            if not (depth[sl] > z_min).any():
+                continue  # fully occluded
             t = _intersect(_relative(sol, c), zero, zero, zero, dN[sl], dE[sl], dD[sl])
             closer = t < depth[sl]
             if not closer.any():
@@ -359,40 +369,59 @@ class Renderer:
 
     # -- internals ---------------------------------------------------------------------------
     def _on_screen(self, R: np.ndarray, c: np.ndarray):
-        """Obstacles that can be in view, with the pixel rectangle (row slice, column slice) of each.
+        """Obstacles that can be in view: ``(solid, (row slice, column slice), z_min)``, nearest first.
 
-        The 8 bounding-box corners are projected with the pinhole model into undistorted normalised
-        coordinates (the projection of a convex solid lies in the hull of its corners' projections);
-        the pixel rectangle is then read off the per-row/column extent of the pixels' own undistorted
-        rays, so lens distortion is handled exactly. A corner behind the camera means the whole image.
+        Each bounding box is clipped by the near plane z = ``_Z_NEAR`` (its corners in front plus
+        the points where its 12 edges cross the plane), and those points are projected with the
+        pinhole model into undistorted normalised coordinates: the projection of the visible part
+        of a convex solid lies in their hull. The pixel rectangle is read off the per-row/column
+        extent of the pixels' own undistorted rays, so lens distortion is handled exactly.
         """
         if not self._solids:
             return []
-        H, W = self.camera.height_px, self.camera.width_px
         P = (self._corners - c) @ R  # (n, 8, 3) camera frame
         z = P[..., 2]
-        front = z > 1e-6
-        any_front, all_front = front.any(1), front.all(1)
+        A, B = P[:, _EDGES[:, 0]], P[:, _EDGES[:, 1]]  # (n, 12, 3)
+        za, zb = A[..., 2], B[..., 2]
+        crosses = (za - _Z_NEAR) * (zb - _Z_NEAR) < 0
         with np.errstate(divide="ignore", invalid="ignore"):
-            x, y = P[..., 0] / z, P[..., 1] / z
+            s = np.where(crosses, (_Z_NEAR - za) / (zb - za), 0.0)
+        Q = A + s[..., None] * (B - A)
+        pts = np.concatenate([P, Q], axis=1)  # (n, 20, 3)
+        valid = np.concatenate([z > _Z_NEAR, crosses], axis=1)
+        zz = np.where(valid, pts[..., 2], 1.0)
+        x, y = pts[..., 0] / zz, pts[..., 1] / zz
         margin = 2.0 * float(self._inv_f)  # two pixels
-        xmin, xmax = x.min(1) - margin, x.max(1) + margin
-        ymin, ymax = y.min(1) - margin, y.max(1) + margin
-        overlaps = (xmax >= self._col_xmin[0]) & (xmin <= self._col_xmax[-1])
+        xmin = np.where(valid, x, np.inf).min(1) - margin
+        xmax = np.where(valid, x, -np.inf).max(1) + margin
+        ymin = np.where(valid, y, np.inf).min(1) - margin
+        ymax = np.where(valid, y, -np.inf).max(1) + margin
+        overlaps = valid.any(1)
+        overlaps &= (xmax >= self._col_xmin[0]) & (xmin <= self._col_xmax[-1])
         overlaps &= (ymax >= self._row_ymin[0]) & (ymin <= self._row_ymax[-1])
-        whole = (slice(0, H), slice(0, W))
-        out = []
-        for k in np.flatnonzero(any_front):
-            sol = self._solids[k]
-            if not all_front[k]:
-                out.append((sol, whole))
-                continue
-            if not overlaps[k]:
-                continue
-            cols = np.flatnonzero((self._col_xmax >= xmin[k]) & (self._col_xmin <= xmax[k]))
-            rows = np.flatnonzero((self._row_ymax >= ymin[k]) & (self._row_ymin <= ymax[k]))
-            if cols.size and rows.size:
-                out.append((sol, (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))))
+        # The depth (camera z) of a convex solid's nearest point is at least that of its nearest
+        # bounding-box corner, since z is linear: a bound for the occlusion test and the order.
+        z_min = np.maximum(z.min(1), _Z_NEAR)
+        ks = np.flatnonzero(overlaps)
+        if self._monotonic_rays:
+            # first column whose rays reach xmin, last whose rays start before xmax (all at once)
+            c0 = np.searchsorted(self._col_xmax, xmin[ks], "left")
+            c1 = np.searchsorted(self._col_xmin, xmax[ks], "right")
+            r0 = np.searchsorted(self._row_ymax, ymin[ks], "left")
+            r1 = np.searchsorted(self._row_ymin, ymax[ks], "right")
+        else:  # a lens so distorted that ray extents are not monotonic in the pixel index
+            c0, c1, r0, r1 = (np.zeros(len(ks), int) for _ in range(4))
+            for i, k in enumerate(ks):
+                cols = np.flatnonzero((self._col_xmax >= xmin[k]) & (self._col_xmin <= xmax[k]))
+                rows = np.flatnonzero((self._row_ymax >= ymin[k]) & (self._row_ymin <= ymax[k]))
+                if cols.size and rows.size:
+                    c0[i], c1[i], r0[i], r1[i] = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+        out = [
+            (self._solids[k], (slice(int(a), int(b)), slice(int(cl), int(cr))), float(z_min[k]))
+            for k, a, b, cl, cr in zip(ks, r0, r1, c0, c1)
+            if b > a and cr > cl
+        ]
+        out.sort(key=lambda item: item[2])
         return out
 
     def _lod(self, depth, nd_abs, norm, inv_scale):
@@ -470,7 +499,10 @@ class Renderer:
         ids = surf.ravel()[flat]
         tb = self._table
         take = lambda a: a.ravel().take(flat)  # noqa: E731
-        col_of = lambda a: a.take(ids)  # noqa: E731
+        if ids.min() == ids.max():  # one obstacle: its parameters are scalars (much faster)
+            col_of = lambda a: a[ids[0]]  # noqa: E731
+        else:
+            col_of = lambda a: a.take(ids)  # noqa: E731
         cosy, siny, hx, hy = col_of(tb["cos"]), col_of(tb["sin"]), col_of(tb["hx"]), col_of(tb["hy"])
         top, bottom, cyl = col_of(tb["top"]), col_of(tb["bottom"]), col_of(tb["cyl"])
         north, east = col_of(tb["north"]), col_of(tb["east"])
@@ -521,14 +553,14 @@ class Renderer:
         nd = np.abs(nN * take(dN) + nE * take(dE) + nD * take(dD))
         lod = self._lod(take(depth), nd, take(self._ray_norm), inv)
         shade = self._shade(nN * self._sun[0] + nE * self._sun[1] + nD * self._sun[2])
-        tex_id = col_of(tb["tex"])
-        single = tex_id.min() == tex_id.max()
-        for k in (np.unique(tex_id) if not single else tex_id[:1]):
-            sel = slice(None) if single else np.flatnonzero(tex_id == k)
+        tex_id = tb["tex"].take(ids)
+        present = np.flatnonzero(np.bincount(tex_id, minlength=len(tb["tex_paths"])))
+        for k in present:
+            sel = slice(None) if len(present) == 1 else np.flatnonzero(tex_id == k)
             cols = sample_mip(self._texture(tb["tex_paths"][k]), u[sel], v[sel], lod[sel])
             fl, ii, sh = flat[sel], ids[sel], shade[sel]
             for ch in range(3):
-                gain = sh * tb["tint"][:, ch].take(ii)
+                gain = sh * (col_of(tb["tint_planes"][ch]) if len(present) == 1 else tb["tint_planes"][ch].take(ii))
                 planes[ch].ravel()[fl] = cols[min(ch, len(cols) - 1)] * gain
 
 
@@ -552,7 +584,7 @@ def _solid_table(solids) -> dict:
         bottom=f32([s.bottom_alt_m for s in solids]),
         cyl=np.asarray([s.kind == "cylinder" for s in solids], bool),
         inv_scale=f32([1.0 / s.scale_m_px for s in solids]),
-        tint=np.ascontiguousarray(f32([s.tint_bgr for s in solids]).reshape(-1, 3)),
+        tint_planes=[f32([s.tint_bgr[ch] for s in solids]) for ch in range(3)],
         tex=np.asarray([paths.index(s.texture) for s in solids], np.int32),
         tex_paths=paths,
     )

@@ -129,8 +129,8 @@ def sample_mip(tex: MipTexture, u_rel, v_rel, lod, u_off: float = 0.0, v_off: fl
     ----------
     tex : the texture.
     u_rel, v_rel : float32 level-0 texture coordinates (column, row) minus ``u_off, v_off``; any
-        real value (the texture tiles). Any shape ``S``: a 2-D map is sampled in place, anything
-        else is laid out in rows of 256 and looked up by level groups.
+        real value (the texture tiles). Any shape ``S``: a 2-D map spanning few levels is sampled
+        in place, anything else is looked up by level groups.
     lod : float32 level of detail of shape ``S``: ``log2`` of the pixel footprint in level-0
         texture pixels. Each sample blends the two levels nearest to it.
     u_off, v_off : float64 offsets added to the coordinates (keeps float32 coordinates small).
@@ -148,7 +148,9 @@ def sample_mip(tex: MipTexture, u_rel, v_rel, lod, u_off: float = 0.0, v_off: fl
     pw, ph = tex.periods[0]
     u = _reduce(u_rel, u_off, pw)
     v = _reduce(v_rel, v_off, ph)
-    if len(shape) == 2:
+    if len(shape) == 2 and np.ceil(lod.max()) - np.floor(lod.min()) <= 2:
+        # A map whose levels of detail span at most three levels (a downward view): remap whole
+        # levels, no gathers. Wider spans (oblique views) would remap every level for every pixel.
         return _sample_dense(tex, u, v, lod)
     planes = _sample_sparse(tex, u.ravel(), v.ravel(), lod.ravel())
     return [p.reshape(shape) for p in planes]
@@ -181,26 +183,39 @@ def _lay(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
 def _sample_sparse(tex: MipTexture, u, v, lod) -> list[np.ndarray]:
     """(N,) samples: grouped by level pair, so each sample is looked up in exactly two levels.
 
-    Each group is laid out as a (rows, 256) map because cv2.remap needs < 32767 rows and columns.
+    The samples are ordered by level once (a stable radix sort on uint8 is O(N)), each level's
+    contiguous run is laid out as a (rows, 256) map (cv2.remap needs < 32767 rows and columns),
+    and the results are put back in the original order once.
     """
     n = u.size
-    out = [np.empty(n, np.float32) for _ in range(tex.channels)]
     top = tex.n_levels - 1
-    base = np.minimum(lod.astype(np.int32), max(top - 1, 0))
+    base = np.minimum(lod, np.float32(max(top - 1, 0))).astype(np.uint8)
+    counts = np.bincount(base, minlength=tex.n_levels)
+    if np.count_nonzero(counts) > 1:
+        order = np.argsort(base, kind="stable")
+        u, v, lod, base = u[order], v[order], lod[order], base[order]
+    else:
+        order = None
     frac = lod - base
-    single = base.min() == base.max()
-    for lvl in (np.unique(base) if not single else base[:1]):
-        idx = slice(None) if single else np.flatnonzero(base == lvl)
-        uu, vv, ff = u[idx], v[idx], frac[idx]
-        m = uu.size
+    out = [np.empty(n, np.float32) for _ in range(tex.channels)]
+    start = 0
+    for lvl in np.flatnonzero(counts):
+        m = int(counts[lvl])
+        sl = slice(start, start + m)
+        start += m
         cols = min(256, m)
         rows = -(-m // cols)
-        uu, vv = _lay(uu, rows, cols), _lay(vv, rows, cols)
+        uu, vv, ff = _lay(u[sl], rows, cols), _lay(v[sl], rows, cols), frac[sl]
         a = [p.ravel()[:m] for p in _remap_level(tex, int(lvl), uu, vv)]
         if top > 0 and ff.max() > 0:
             b = [p.ravel()[:m] for p in _remap_level(tex, int(lvl) + 1, uu, vv)]
             for pa, pb in zip(a, b):
                 pa += ff * (pb - pa)
         for o, pa in zip(out, a):
-            o[idx] = pa
+            o[sl] = pa
+    if order is not None:
+        for k, o in enumerate(out):
+            back = np.empty_like(o)
+            back[order] = o
+            out[k] = back
     return out
