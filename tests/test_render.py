@@ -398,22 +398,64 @@ def test_result_fields_and_sky():
 
 
 def test_render_time_budget():
-    """320x240 over the obstacle field with obstacles in view, one OpenCV thread.
-    Budget 15 ms; asserted at 25 ms so a loaded CI machine does not flake."""
+    """320x240 over the obstacle field with obstacles in view, on one OpenCV thread.
+
+    The budget is 15 ms. What is asserted is the CPU time of the rendering thread (so that other
+    jobs on a shared machine do not count against it), with a 25 ms bound so that a slower CI
+    machine does not flake; the figures are printed (pytest -s)."""
     sc = load_scenario("obstacle_field")
     r = Renderer(sc, CAM, rng=0)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         poses = [camera_pose(np.array([16.0 + 0.1 * i, 0.0, -5.0]), euler_to_R(0.03, -0.05, 0.2), CAM) for i in range(12)]
-        assert r.render(*poses[0]).obstacle_fraction > 0.05
-        times = []
+        assert r.render(*poses[0]).obstacle_fraction > 0.2
+        cpu, wall = [], []
         for pose in poses:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             r.render(*pose)
-            times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+            wall.append(time.perf_counter() - t0)
     finally:
         cv2.setNumThreads(threads)
-    median_ms = 1e3 * float(np.median(times[2:]))
-    print(f"render median {median_ms:.2f} ms")
-    assert median_ms <= 25.0
+    cpu_ms, wall_ms = 1e3 * float(np.median(cpu[2:])), 1e3 * float(np.median(wall[2:]))
+    print(f"render median: {cpu_ms:.2f} ms CPU, {wall_ms:.2f} ms wall")
+    assert cpu_ms <= 25.0
+
+
+class _NoCulling(Renderer):
+    """Every obstacle tested against every pixel, in scenario order, no occlusion skip."""
+
+    def _on_screen(self, R, c):
+        whole = (slice(0, self.camera.height_px), slice(0, self.camera.width_px))
+        return [(sol, whole, 0.0) for sol in self._solids]
+
+
+@pytest.mark.parametrize("cam", [CAM, CameraModel.from_fov(hfov_deg=70.0, dist=[-0.3, 0.1, 0.0, 0.0, 0.0])])
+def test_culling_and_ordering_change_nothing(cam):
+    """Screen-rectangle culling (near-plane clipped, distortion-aware), nearest-first order and the
+    occlusion skip are optimisations: the frame must equal the brute-force one exactly."""
+    rng = np.random.default_rng(5)
+    obstacles = []
+    for i in range(25):
+        n, e = rng.uniform(-6, 6, 2)
+        if i % 2:
+            obstacles.append(box(n, e, *rng.uniform(0.3, 2.0, 2), rng.uniform(0.3, 3.0), yaw=rng.uniform(0, 90),
+                                 base=rng.choice([0.0, 0.5])))
+        else:
+            obstacles.append(cyl(n, e, rng.uniform(0.2, 0.8), rng.uniform(0.3, 3.0)))
+    obstacles.append(box(0.0, 1.5, 10.0, 0.3, 3.0))  # a wall reaching behind the camera of pose 4
+    sc = world(obstacles, slope=(0.05, -0.03))
+    fast, slow = Renderer(sc, cam), _NoCulling(sc, cam)
+    poses = [
+        camera_pose(np.array([0.0, 0.0, -1.2]), euler_to_R(0.1, 1.2, 0.4), cam),  # low, oblique, among them
+        camera_pose(np.array([1.0, -2.0, -6.0]), euler_to_R(-0.1, 0.05, 2.0), cam),
+        camera_pose(np.array([-3.0, 2.0, -2.0]), euler_to_R(0.0, np.pi / 2, -0.7), cam),  # forward, corners behind
+        camera_pose(np.array([0.0, 0.5, -1.5]), euler_to_R(0.0, np.pi / 2 - 0.1, 0.3), cam),  # beside the wall
+    ]
+    for R_ned_cam, c in poses:
+        a, b = fast.render(R_ned_cam, c, noise=False), slow.render(R_ned_cam, c, noise=False)
+        assert (a.obstacle_id >= 0).mean() > 0.05
+        np.testing.assert_array_equal(a.obstacle_id, b.obstacle_id)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+        np.testing.assert_array_equal(a.image, b.image)
