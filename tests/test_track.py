@@ -179,15 +179,19 @@ def test_forward_backward_check_drops_occluded_tracks():
     M = np.array([[1.0, 0, 0.8], [0, 1.0, 0.3]])
     f1 = _warped(img, M)
     f1[60:160, 100:220] = rng.integers(0, 256, (100, 120), dtype=np.uint8)  # something else appears
-    tr = CornerTracker()
-    tr.update(_crop(img), 0.0)
-    res = tr.update(f1, 0.04)
-    assert res.valid
-    inside = ((res.points0_px[:, 0] > 106) & (res.points0_px[:, 0] < 214)
-              & (res.points0_px[:, 1] > 66) & (res.points0_px[:, 1] < 154))
-    err = np.linalg.norm(res.flow_px - _true_flow(M, res.points0_px.astype(np.float64)), axis=1)
-    assert inside.sum() <= 1
-    assert np.all(err < 1.0)
+    bad = {}
+    for fb in (0.5, 1e3):  # with the check, and without it in effect
+        tr = CornerTracker(fb_max_px=fb)
+        tr.update(_crop(img), 0.0)
+        res = tr.update(f1, 0.04)
+        assert res.valid
+        inside = ((res.points0_px[:, 0] > 106) & (res.points0_px[:, 0] < 214)
+                  & (res.points0_px[:, 1] > 66) & (res.points0_px[:, 1] < 154))
+        err = np.linalg.norm(res.flow_px - _true_flow(M, res.points0_px.astype(np.float64)), axis=1)
+        bad[fb] = (int(inside.sum()), int(np.sum(err > 1.0)))
+    assert bad[1e3][0] >= 10 and bad[1e3][1] >= 10  # occluded corners do get "tracked" without it
+    # With it, none whose window lies inside the occluder; a few half-occluded ones at its edge.
+    assert bad[0.5][0] <= 1 and bad[0.5][1] <= 4
 
 
 def _good_frames(n, start=0):

@@ -185,14 +185,19 @@ class CornerTracker:
     win_size : LK window (px). 9x9 tracks sub-pixel shifts of real textures as well as 15x15 here
         (median error ~0.05 px either way) at a third of the cost (~0.6 vs ~2.2 ms per direction
         for 150 corners on one core).
-    max_level : LK pyramid levels above the base (3 → motions up to ~ 2**3 * win/2 px).
+    max_level : LK pyramid levels above the base without a prior (3: displacements up to ~60 px).
+    max_level_with_prior : levels when ``update`` gets a prior homography: the prior removes the
+        rotation, what is left (translational flow) needs fewer levels, and each level costs
+        (2: ~30 px; 0.3 ms less per frame). Without a prior, 2 levels are not enough under fast
+        rotation (wrong, forward-backward-consistent matches).
     fb_max_px : maximum forward-backward error of a kept track (px).
     min_corners : fewer detections than this at ``min_threshold`` → "textureless frame".
     min_tracks : fewer surviving tracks → "too few tracks" (arrays still returned).
     black_mean, saturated_mean : mean grey level below/above which a frame is black/saturated.
     saturated_fraction : fraction of pixels at 255 above which a frame is saturated.
     min_std : grey-level standard deviation below which a frame is textureless.
-    lk_iterations, lk_epsilon_px : LK stopping criteria per pyramid level.
+    lk_iterations, lk_epsilon_px : LK stopping criteria per pyramid level (10 iterations or a step
+        below 0.03 px: as accurate here as 20 / 0.01, ~10 % faster).
     """
 
     def __init__(
@@ -206,6 +211,7 @@ class CornerTracker:
         adapt_gain: float = 0.25,
         win_size: tuple[int, int] = (9, 9),
         max_level: int = 3,
+        max_level_with_prior: int = 2,
         fb_max_px: float = 0.5,
         min_corners: int = 10,
         min_tracks: int = 10,
@@ -213,8 +219,8 @@ class CornerTracker:
         saturated_mean: float = 245.0,
         saturated_fraction: float = 0.5,
         min_std: float = 2.0,
-        lk_iterations: int = 20,
-        lk_epsilon_px: float = 0.01,
+        lk_iterations: int = 10,
+        lk_epsilon_px: float = 0.03,
     ):
         if int(max_corners) != max_corners or max_corners <= 0:
             raise ValueError(f"max_corners must be a positive integer, got {max_corners!r}")
@@ -230,8 +236,9 @@ class CornerTracker:
             raise ValueError(f"adapt_gain must be in [0, 1], got {adapt_gain}")
         if len(win_size) != 2 or min(win_size) < 3 or any(int(v) % 2 == 0 for v in win_size):
             raise ValueError(f"win_size must be two odd integers >= 3, got {win_size!r}")
-        if int(max_level) != max_level or max_level < 0:
-            raise ValueError(f"max_level must be an integer >= 0, got {max_level!r}")
+        for name, lv in (("max_level", max_level), ("max_level_with_prior", max_level_with_prior)):
+            if int(lv) != lv or lv < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {lv!r}")
         if not fb_max_px > 0:
             raise ValueError(f"fb_max_px must be > 0, got {fb_max_px}")
         if min_corners < 1 or min_tracks < 1:
@@ -251,6 +258,7 @@ class CornerTracker:
         self.adapt_gain = float(adapt_gain)
         self.win_size = (int(win_size[0]), int(win_size[1]))
         self.max_level = int(max_level)
+        self.max_level_with_prior = int(max_level_with_prior)
         self.fb_max_px = float(fb_max_px)
         self.min_corners = int(min_corners)
         self.min_tracks = int(min_tracks)
@@ -326,10 +334,10 @@ class CornerTracker:
         prior_homography : optional (3, 3) homography mapping pixels of the previous frame to
             where they are expected in this one, typically the gyro-measured rotation
             (:func:`mav_ssl.flow.derotate.rotation_prior_homography`). It is only LK's starting
-            point, in both directions (forward from ``H p0``, backward from ``H^-1 p1``): with fast
+            point, in both directions (forward from ``H p0``, backward from ``p1 - (H p0 - p0)``): with fast
             rotation the raw displacement can exceed what the pyramid captures, and LK then settles
             on a wrong but forward-backward consistent match in repetitive texture. A non-finite or
-            singular prior is ignored (the tracker then starts from zero flow).
+            degenerate prior is ignored (the tracker then starts from zero flow).
 
         Raises
         ------
@@ -340,7 +348,7 @@ class CornerTracker:
             H = np.asarray(prior_homography, dtype=np.float64)
             if H.shape != (3, 3):
                 raise ValueError(f"prior_homography must be a (3, 3) array, got shape {H.shape}")
-            if not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+            if not np.all(np.isfinite(H)) or not np.any(H[:2, :2]):
                 H = None
         reason = self._check_frame(gray)
         try:
@@ -417,7 +425,8 @@ class CornerTracker:
         p0 = self._prev_pts
         t0_s = self._prev_t
         n_det = len(p0)
-        lk = dict(winSize=self.win_size, maxLevel=self.max_level, criteria=self._criteria)
+        levels = self.max_level if H is None else self.max_level_with_prior
+        lk = dict(winSize=self.win_size, maxLevel=levels, criteria=self._criteria)
         if H is None:
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, None, **lk)
             # Backward from scratch, not from p0 as initial guess: a guess at the answer would bias
@@ -426,8 +435,9 @@ class CornerTracker:
         else:
             guess1 = _apply_homography(H, p0)
             p1, st1, _ = cv2.calcOpticalFlowPyrLK(img0, img1, p0, guess1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-            # Backward from the prior's inverse image of p1 (not from p0 itself: no bias to pass).
-            guess0 = _apply_homography(np.linalg.inv(H), p1)
+            # Backward from p1 minus the predicted displacement (~ H^-1 p1 for a smooth prior), not
+            # from p0 itself: no bias toward passing the check.
+            guess0 = np.ascontiguousarray(p1 - (guess1 - p0), dtype=np.float32)
             p0b, st0, _ = cv2.calcOpticalFlowPyrLK(img1, img0, p1, guess0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
         p0 = p0.reshape(-1, 2)
         p1 = p1.reshape(-1, 2)
