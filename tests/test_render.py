@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mav_ssl.camera import CameraModel, Plane, camera_pose
+from mav_ssl.camera import CameraModel, camera_pose
 from mav_ssl.geometry import euler_to_R
 from mav_ssl.sim import (
     Box,
@@ -294,6 +294,8 @@ def test_raycast_rangefinder_closed_forms():
     uv = uv_grid(CAM)[::97]
     rays = np.concatenate([CAM.pixel_to_normalized(uv), np.ones((len(uv), 1))], 1) @ R_ned_cam.T
     rng_m, ids = raycast(sc, c, rays)
+    rng2, ids2 = Renderer(sc, CAM).raycast(c, rays)
+    assert np.array_equal(rng_m, rng2) and np.array_equal(ids, ids2)
     vi, ui = uv[:, 1].astype(int), uv[:, 0].astype(int)
     assert np.array_equal(ids, res.obstacle_id[vi, ui])
     np.testing.assert_allclose(rng_m, res.depth_m[vi, ui] * np.linalg.norm(rays, axis=1), rtol=1e-5)
@@ -459,3 +461,15 @@ def test_culling_and_ordering_change_nothing(cam):
         np.testing.assert_array_equal(a.obstacle_id, b.obstacle_id)
         np.testing.assert_array_equal(a.depth_m, b.depth_m)
         np.testing.assert_array_equal(a.image, b.image)
+
+
+def test_render_flight_follows_the_flight():
+    from mav_ssl.sim import make_flight
+
+    sc = world([box(2.0, 0.0, 1.0, 1.0, 1.0)], lighting=Lighting(noise_std=1.0))
+    f = make_flight("lateral", height_m=4.0, speed_m_s=2.0, duration_s=0.2, fps=20, rng=0)
+    frames = list(Renderer(sc, CAM, rng=3).render_flight(f))
+    assert [t for t, _ in frames] == list(f.t_s)
+    single = Renderer(sc, CAM, rng=3)
+    for (t, res), p, R in zip(frames, f.p_ned, f.R_ned_body):
+        np.testing.assert_array_equal(res.image, single.render_pose(p, R).image)

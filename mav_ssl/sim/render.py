@@ -206,7 +206,13 @@ def raycast(scenario: Scenario, origins_ned: np.ndarray, dirs_ned: np.ndarray):
     -------
     range_m : (N,) float64 distance along the unit direction to the first hit; ``inf`` if none.
     obstacle_id : (N,) int16; -1 ground, -2 nothing hit, i >= 0 obstacle index.
+
+    :meth:`Renderer.raycast` does the same without re-resolving the obstacles on every call.
     """
+    return _raycast(scenario.ground_plane, _solids(scenario), origins_ned, dirs_ned)
+
+
+def _raycast(plane: Plane, solids, origins_ned, dirs_ned):
     d = np.asarray(dirs_ned, dtype=np.float64).reshape(-1, 3)
     o = np.broadcast_to(np.asarray(origins_ned, dtype=np.float64), d.shape)
     norm = np.linalg.norm(d, axis=1)
@@ -214,9 +220,9 @@ def raycast(scenario: Scenario, origins_ned: np.ndarray, dirs_ned: np.ndarray):
         raise ValueError("raycast: origins must be finite and directions finite and non-zero")
     d = d / norm[:, None]
     args = (o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2])
-    best = _intersect_ground(scenario.ground_plane, *args)
+    best = _intersect_ground(plane, *args)
     ids = np.where(np.isfinite(best), ID_GROUND, ID_NOTHING).astype(np.int16)
-    for sol in _solids(scenario):
+    for sol in solids:
         t = _intersect(sol, *args)
         closer = t < best
         best = np.where(closer, t, best)
@@ -276,6 +282,10 @@ class Renderer:
         """Render the view of this renderer's camera on a vehicle at ``p_ned`` with attitude ``R_ned_body``."""
         R_ned_cam, c_ned = camera_pose(p_ned, R_ned_body, self.camera)
         return self.render(R_ned_cam, c_ned, **kw)
+
+    def raycast(self, origins_ned: np.ndarray, dirs_ned: np.ndarray):
+        """:func:`raycast` into this renderer's scenario: ``(range_m (N,), obstacle_id (N,))``."""
+        return _raycast(self.scenario.ground_plane, self._solids, origins_ned, dirs_ned)
 
     def render_flight(self, flight, *, noise: bool = True):
         """Yield ``(t_s, RenderResult)`` for every frame of a :class:`mav_ssl.sim.flight.Flight`."""
