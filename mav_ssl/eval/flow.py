@@ -164,6 +164,19 @@ def _footprint_radius(obstacle) -> float:
     return 0.5 * float(np.hypot(*obstacle.size_m))
 
 
+def _write_frames_csv(path, by_cond) -> None:
+    import csv
+
+    cols = ["height_bin_m", "speed_bin_m_s", "valid", "reason", "roughness_px", "roughness_rel", "n_corners",
+            "obstacle_cover", "tallest_obstacle_m", "height_m", "ground_flow_px"]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for (h, v), scores in by_cond.items():
+            for s in scores:
+                w.writerow([h, v] + [getattr(s, c) for c in cols[2:]])
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of flights, noise and RANSAC (default 0)")
     parser.add_argument("--model", choices=("linear", "quadratic"), default="linear",
@@ -172,6 +185,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flights-per-condition", type=int, default=3,
                         help="obstacle-field flights per height x speed bin (default 3), plus one over flat ground")
     parser.add_argument("--quick", action="store_true", help="a small subset (for smoke tests): fewer bins and frames")
+    parser.add_argument("--frames-csv", metavar="PATH",
+                        help="also write one row per obstacle-flight frame pair (pipeline output and truth) to PATH")
 
 
 def run(args) -> dict:
@@ -205,6 +220,8 @@ def run(args) -> dict:
     for h, v, renderer, flight in progress(jobs, label="obstacle flights"):
         by_cond.setdefault((h, v), []).extend(run_flight(flight, renderer, camera, model=args.model, rng=rng))
 
+    if getattr(args, "frames_csv", None):
+        _write_frames_csv(args.frames_csv, by_cond)
     pooled_lab, pooled_eps, pooled_rel = [], [], []
     n_invalid = 0
     cond_out = []
