@@ -47,6 +47,14 @@ class GaborBank:
             raise ValueError(f"wavelengths_px must be non-empty and >= 2 px (Nyquist), got {self.wavelengths_px}")
         if len(self.orientations_deg) == 0:
             raise ValueError("orientations_deg must be non-empty")
+        # the 1-D kernels, once: (wavelength used, orientation, on the halved image?, kernels)
+        plan = []
+        for lam in self.wavelengths_px:
+            half = lam >= self.half_res_from_px
+            for th in self.orientations_deg:
+                lam_used = lam / 2.0 if half else lam
+                plan.append((half, self.kernels_1d(lam_used, th)))
+        object.__setattr__(self, "_plan", tuple(plan))
 
     @property
     def n_filters(self) -> int:
@@ -65,11 +73,12 @@ class GaborBank:
         f = lambda a: a.astype(np.float32)  # noqa: E731
         return f(env * np.cos(kx * x)), f(env * np.sin(kx * x)), f(env * np.cos(ky * x)), f(env * np.sin(ky * x)), f(env)
 
-    def _magnitude(self, g: np.ndarray, lam: float, th: float) -> np.ndarray:
+    @staticmethod
+    def _magnitude(g: np.ndarray, kernels) -> np.ndarray:
         """(H, W) float32 magnitude of one complex Gabor response of the float32 image ``g``."""
         one = np.ones(1, np.float32)
         border = cv2.BORDER_REFLECT101
-        cx, sx, cy, sy, env = self.kernels_1d(lam, th)
+        cx, sx, cy, sy, env = kernels
         # separable complex filter (cx + i sx)(x) · (cy + i sy)(y); sepFilter2D takes (kernelX, kernelY)
         if np.abs(sy).max() < 1e-6:  # carrier along x only: the y kernel is the bare envelope
             re = cv2.sepFilter2D(g, -1, cx, cy, borderType=border)
@@ -93,18 +102,17 @@ class GaborBank:
         if g.ndim != 2:
             raise ValueError(f"gray must be HxW, got shape {g.shape}")
         H, W = g.shape
-        out = np.empty((H, W, self.n_filters), np.float32)
-        half = cv2.pyrDown(g) if min(H, W) >= 16 else None
-        k = 0
-        for lam in self.wavelengths_px:
-            use_half = half is not None and lam >= self.half_res_from_px
-            for th in self.orientations_deg:
-                if use_half:
-                    mag = self._magnitude(half, lam / 2.0, th)
-                    out[..., k] = cv2.resize(mag, (W, H), interpolation=cv2.INTER_LINEAR)
-                else:
-                    out[..., k] = self._magnitude(g, lam, th)
-                k += 1
+        if min(H, W) < 16:
+            raise ValueError(f"image must be at least 16x16 for the Gabor bank, got {W}x{H}")
+        half = cv2.pyrDown(g) if any(h for h, _ in self._plan) else None
+        planes = []
+        for use_half, kern in self._plan:
+            if use_half:
+                planes.append(cv2.resize(self._magnitude(half, kern), (W, H), interpolation=cv2.INTER_LINEAR))
+            else:
+                planes.append(self._magnitude(g, kern))
+        # one interleaving copy at the end: strided writes into out[..., k] cost more than the filters
+        out = cv2.merge(planes)
         return out
 
 
@@ -122,10 +130,11 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.n
     bank = bank or GaborBank()
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     mag = bank.magnitudes(gray)
-    feats = np.empty(img.shape[:2] + (N_COLOUR + bank.n_filters,), np.float32)
-    feats[..., :N_COLOUR] = img.astype(np.float32) * (1.0 / 255.0)
+    H, W = img.shape[:2]
     # cv2.log is vectorised; numpy's float32 log1p costs ~16 ms here
-    feats[..., N_COLOUR:] = cv2.log(mag * 0.125 + 1.0)
+    tex = cv2.log(cv2.add(cv2.multiply(mag.reshape(H, -1), 0.125), 1.0)).reshape(H, W, -1)
+    col = cv2.multiply(img.astype(np.float32), 1.0 / 255.0)
+    feats = np.concatenate([col, tex], axis=2)
     return feats
 
 

@@ -47,6 +47,8 @@ __all__ = [
     "homography_from_poses",
     "homography_map",
     "planar_fit_map",
+    "rotation_map",
+    "ventral_flow_check",
     "FOECheck",
     "foe_check",
     "track_corners",
@@ -112,6 +114,17 @@ def homography_map(H: np.ndarray, width_px: int, height_px: int) -> tuple[np.nda
     return mx, my
 
 
+def rotation_map(camera: CameraModel, R_c0_c1: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(map_x, map_y) where frame-0 pixels would go under the rotation alone (points at infinity).
+
+    With :func:`homography_map` / :func:`planar_fit_map` it gives the translational ground flow,
+    ``hypot(map - rotation_map)``, the parallax sensitivity used by :func:`motion_cue`.
+    """
+    R = np.eye(3) if R_c0_c1 is None else np.asarray(R_c0_c1, dtype=np.float64)
+    K = camera.K
+    return homography_map(K @ R.T @ np.linalg.inv(K), camera.width_px, camera.height_px)
+
+
 def planar_fit_map(fit, camera: CameraModel, R_c0_c1: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(map_x, map_y) predicted frame-1 positions of every frame-0 pixel from a planar flow fit.
 
@@ -145,6 +158,30 @@ def planar_fit_map(fit, camera: CameraModel, R_c0_c1: np.ndarray | None = None) 
     return mx, my
 
 
+def ventral_flow_check(fit, c_c0_m: np.ndarray, h_m: float, max_rel_error: float = 0.08) -> tuple[bool, str]:
+    """Is a planar flow fit the *ground's* plane? Compare its ventral flow with telemetry's.
+
+    A box top is a plane too, and when it fills much of the view RANSAC may prefer it; its flow
+    is larger by h / (h - height). The telemetry (velocity × frame interval = camera displacement
+    ``c_c0_m`` in camera-0 coordinates, and the rangefinder's ``h_m``) predicts the ground's ventral
+    flow ``c_xy / h`` per interval; the fit's ``ventral_flow_1_s · dt_s`` must agree within
+    ``max_rel_error`` of its length. Returns ``(ok, reason)``.
+    """
+    if not (np.isfinite(h_m) and h_m > 0):
+        raise ValueError(f"h_m must be > 0, got {h_m}")
+    expected = np.asarray(c_c0_m, dtype=np.float64)[:2] / h_m
+    got = np.asarray(fit.ventral_flow_1_s, dtype=np.float64) * fit.dt_s
+    scale = np.linalg.norm(expected)
+    if not np.all(np.isfinite(got)):
+        return False, "planar fit has no ventral flow"
+    if scale < 1e-6:
+        return False, "telemetry says the camera hardly moved sideways: ventral flow not checkable"
+    err = float(np.linalg.norm(got - expected) / scale)
+    if err > max_rel_error:
+        return False, f"planar fit is not the ground: ventral flow off by {100 * err:.0f} % of telemetry's (> {100 * max_rel_error:.0f} %)"
+    return True, ""
+
+
 # -- focus of expansion ----------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class FOECheck:
@@ -155,25 +192,29 @@ class FOECheck:
     foe_cam : (3,) unit vector, the estimated direction of translation in camera-0 coordinates
         (the FOE as a ray; sign-free), NaN if not estimated.
     angle_deg : angle between it and the expected translation direction.
-    residual_deg : median angle between each flow vector and the radial direction from the FOE.
+    residual_px : median length of the flow's component perpendicular to the radial direction from
+        the FOE (px): what a rotation or a wrong FOE adds to a purely radial field.
     n_tracks : tracks used.
     valid : the frame passes; reason : why not.
     """
 
     foe_cam: np.ndarray
     angle_deg: float
-    residual_deg: float
+    residual_px: float
     n_tracks: int
     valid: bool
     reason: str = ""
 
 
-def track_corners(gray0: np.ndarray, gray1: np.ndarray, max_corners: int = 200, fb_max_px: float = 1.0):
+def track_corners(gray0: np.ndarray, gray1: np.ndarray, max_corners: int = 300, fb_max_px: float = 1.0,
+                  quality: float = 1e-3, min_distance_px: float = 6.0):
     """Harris corners of frame 0 tracked into frame 1 by pyramidal Lucas–Kanade (the paper's FOE input).
 
+    ``quality`` is relative to the strongest corner; 1e-3 rather than OpenCV's customary 1e-2 because
+    one strong corner (a table leg against the wall) would otherwise leave the floor without any.
     Returns ``(points0_px, points1_px)``, (N, 2) float32, forward-backward checked.
     """
-    p0 = cv2.goodFeaturesToTrack(gray0, max_corners, 0.01, 8, useHarrisDetector=True, k=0.04)
+    p0 = cv2.goodFeaturesToTrack(gray0, max_corners, quality, min_distance_px, useHarrisDetector=True, k=0.04)
     if p0 is None or len(p0) == 0:
         e = np.zeros((0, 2), np.float32)
         return e, e.copy()
@@ -192,7 +233,7 @@ def foe_check(
     t_expected_c0: np.ndarray,
     R_c0_c1: np.ndarray | None = None,
     max_angle_deg: float = 12.0,
-    max_residual_deg: float = 10.0,
+    max_residual_px: float = 0.6,
     min_tracks: int = 12,
     min_flow_px: float = 0.5,
 ) -> FOECheck:
@@ -204,8 +245,8 @@ def foe_check(
     singular vector of the stacked unit-normal lines, refined by 3 rounds of reweighting
     (1 / max(|residual|, 1e-3)) against bad tracks. Homogeneous ``e`` also covers a FOE at infinity
     (a downward camera moving sideways). The frame passes when e is within ``max_angle_deg`` of
-    ``t_expected_c0`` and the median angle between flow vectors and the directions radial from e
-    is below ``max_residual_deg`` — the paper's "mean and variance of the intersection points
+    ``t_expected_c0`` and the median flow component perpendicular to the directions radial from e
+    is below ``max_residual_px`` — the paper's "mean and variance of the intersection points
     within thresholds", without its failure at a FOE near infinity.
     """
     p0 = np.asarray(points0_px, dtype=np.float64).reshape(-1, 2)
@@ -240,15 +281,14 @@ def foe_check(
     # radial direction from the FOE at each point (homogeneous-safe: p·e_z - e_xy)
     radial = h0[:, :2] * e[2] - e[None, :2]
     cross = np.abs(f[:, 0] * radial[:, 1] - f[:, 1] * radial[:, 0])
-    denom = np.linalg.norm(f, axis=1) * np.linalg.norm(radial, axis=1)
-    ang = np.degrees(np.arcsin(np.clip(cross / np.maximum(denom, 1e-12), 0.0, 1.0)))
-    residual = float(np.median(ang))
+    perp_px = camera.fx * cross / np.maximum(np.linalg.norm(radial, axis=1), 1e-12)
+    residual = float(np.median(perp_px))
     te = t / np.linalg.norm(t)
     angle = float(np.degrees(np.arccos(np.clip(abs(e @ te), 0.0, 1.0))))
     if angle > max_angle_deg:
         return FOECheck(e, angle, residual, n, False, f"FOE {angle:.1f} deg from the expected translation (> {max_angle_deg})")
-    if residual > max_residual_deg:
-        return FOECheck(e, angle, residual, n, False, f"flow not radial from the FOE: median {residual:.1f} deg (> {max_residual_deg})")
+    if residual > max_residual_px:
+        return FOECheck(e, angle, residual, n, False, f"flow not radial from the FOE: median {residual:.2f} px off (> {max_residual_px})")
     return FOECheck(e, angle, residual, n, True, "")
 
 
@@ -280,13 +320,16 @@ class MotionCue:
     Attributes
     ----------
     zeta : (n,) float64, ζ_i: fraction of the region's pixels with s > T.
+    agreement : (n,) float64, ζ'_i: the same fraction with each pixel weighted by how telling its
+        agreement is (see ``ground_flow_px`` of :func:`motion_cue`); = ζ without weights.
     inconsistent : (n,) float64, o_i: fraction textured (sqrt(σ0σ1) > σ_min) but with s <= T.
-    evidence : (n,) float64, z_i = ζ_i - o_i ∈ [-1, 1] (+ ground, - obstacle, 0 no information).
+    evidence : (n,) float64, z_i = ζ'_i - o_i ∈ [-1, 1] (+ ground, - obstacle, 0 no information).
     similarity : (H, W) float32, s (NaN where the prediction leaves frame 1).
     valid : bool; reason : str.
     """
 
     zeta: np.ndarray
+    agreement: np.ndarray
     inconsistent: np.ndarray
     evidence: np.ndarray
     similarity: np.ndarray
@@ -296,7 +339,7 @@ class MotionCue:
     @classmethod
     def invalid(cls, n: int, shape, reason: str) -> "MotionCue":
         z = np.zeros(n)
-        return cls(z, z.copy(), z.copy(), np.full(shape, np.nan, np.float32), False, reason)
+        return cls(z, z.copy(), z.copy(), z.copy(), np.full(shape, np.nan, np.float32), False, reason)
 
 
 def motion_cue(
@@ -306,9 +349,11 @@ def motion_cue(
     map_y: np.ndarray,
     labels: np.ndarray,
     n_regions: int,
-    threshold: float = 4.0,
+    threshold: float = 8.0,
     sigma_min: float = 6.0,
     radius_px: int = 3,
+    ground_flow_px: np.ndarray | None = None,
+    flow_ref_px: float = 4.0,
 ) -> MotionCue:
     """ζ_i, o_i and z_i for frame 0's superpixels, given where the ground hypothesis puts each
     frame-0 pixel in frame 1 (``map_x``, ``map_y``; e.g. from :func:`homography_map`).
@@ -321,6 +366,14 @@ def motion_cue(
     threshold : T, similarity threshold (grey levels).
     sigma_min : texture (grey levels) above which a dissimilar patch counts as obstacle evidence.
     radius_px : patch half-size.
+    ground_flow_px : optional (H, W) translational ground flow (px), e.g.
+        ``hypot(map_x - rot_x, map_y - rot_y)`` with :func:`rotation_map`. Agreement only says
+        "ground" where an obstacle would have moved differently: an object standing on the
+        ground at relative depth δ in front of it moves by ≈ δ·f_g more, so agreement at small f_g
+        (near the focus of expansion, far away) proves little. Ground-consistent pixels then count
+        with weight ``min(1, f_g / flow_ref_px)`` in the evidence z (ζ itself stays the paper's
+        unweighted fraction).
+    flow_ref_px : the translational flow at which agreement counts fully.
     """
     g0 = np.asarray(gray0)
     H, W = g0.shape
@@ -339,5 +392,12 @@ def motion_cue(
     size = np.maximum(np.bincount(lab, minlength=n_regions), 1).astype(np.float64)
     zeta = np.bincount(lab, weights=good, minlength=n_regions) / size
     incons = np.bincount(lab, weights=bad, minlength=n_regions) / size
+    if ground_flow_px is not None:
+        if flow_ref_px <= 0:
+            raise ValueError(f"flow_ref_px must be > 0, got {flow_ref_px}")
+        wgt = np.minimum(np.nan_to_num(np.asarray(ground_flow_px, np.float64).ravel(), nan=0.0) / flow_ref_px, 1.0)
+        zeta_w = np.bincount(lab, weights=good * wgt, minlength=n_regions) / size
+    else:
+        zeta_w = zeta
     sim = np.where(inside, s, np.nan).astype(np.float32)
-    return MotionCue(zeta, incons, zeta - incons, sim, True, "")
+    return MotionCue(zeta, zeta_w, incons, zeta_w - incons, sim, True, "")

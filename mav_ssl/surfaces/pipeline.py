@@ -5,7 +5,11 @@ One frame (``SurfaceClassifier.classify``):
 1. EGBIS superpixels and their region graph (:mod:`.superpixels`);
 2. colour + Gabor features, per-superpixel means (:mod:`.features`);
 3. nearest world-model Gaussian: λ_i, π_i (:mod:`.world_model`);
-4. MRF field ``h_i = π_i λ_i + κ z_i`` (z_i: the motion evidence of :mod:`.motion`, when given)
+4. MRF field ``h_i = π_i λ_i + κ_g ζ'_i - κ_o o_i`` (the motion cue of :mod:`.motion`, when given:
+   ζ' agreement with the ground's predicted motion, o textured disagreement; κ_g < κ_o because
+   agreement is weak evidence — an object close to the ground, or far ahead, moves almost as the
+   ground does — while a textured patch that disagrees cannot be ground once the FOE check has
+   vouched for the predicted motion)
    and edge weights ``w_ij = β exp(-c u_ij)``, u_ij the mean Sobel magnitude (grey levels/px) on
    the shared boundary (paper eqs. 4–8); minimised exactly by graph cut (default) or by the
    paper's annealed Gibbs sampler (:mod:`.mrf`);
@@ -42,21 +46,28 @@ class SurfaceParams:
     seg_scale, seg_sigma, seg_min_size_px, seg_downsample : EGBIS (see ``superpixels.segment``).
     beta : weight of the smoothness term (energy units per edge).
     edge_c : c of ω = exp(-c u) [1 / (grey levels / px)].
-    kappa : weight of the motion evidence in the field (energy units).
+    kappa_ground : weight of the motion agreement ζ' in the field (energy units).
+    kappa_obstacle : weight of the motion disagreement o in the field (energy units).
     confidence_cap : π_i is clipped to this (energy units): one very distant Gaussian must not
         make a superpixel immune to its neighbours.
     prob_temperature : T_p of the ground probability.
+    weighting : "paper" (eqs. 4, 6 as written: one vote per superpixel and per edge) or "area"
+        (the field scaled by the region's size over the mean size, each edge weight by its
+        boundary length over the mean: the energy then approximates a pixel-level MRF, so a few
+        small regions cannot outvote a large one).
     """
 
     seg_scale: float = 100.0
     seg_sigma: float = 0.5
     seg_min_size_px: int = 40
     seg_downsample: int = 2
-    beta: float = 1.0
+    beta: float = 0.5
     edge_c: float = 0.1
-    kappa: float = 4.0
+    kappa_ground: float = 0.0
+    kappa_obstacle: float = 4.0
     confidence_cap: float = 20.0
     prob_temperature: float = 1.0
+    weighting: str = "area"
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,8 +189,14 @@ class SurfaceClassifier:
         pi = np.minimum(cls.confidence, p.confidence_cap)
         h = pi * cls.label
         if motion is not None and motion.valid:
-            h = h + p.kappa * motion.evidence
+            h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * motion.inconsistent
         w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
+        if p.weighting == "area":
+            h = h * (frame.counts / max(frame.counts.mean(), 1.0))
+            bc = frame.graph.boundary_count
+            w = w * (bc / max(bc.mean(), 1.0)) if bc.size else w
+        elif p.weighting != "paper":
+            raise ValueError(f"weighting must be 'paper' or 'area', got {p.weighting!r}")
         return MRFProblem(h, frame.graph.edges, w), cls.label, pi
 
     def classify(

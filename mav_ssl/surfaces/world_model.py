@@ -58,7 +58,7 @@ class WorldModel:
     min_count : drop Gaussians built from fewer pixels.
     """
 
-    def __init__(self, merge_radius: float = 1.0, reg: float = 1e-3, max_per_label: int = 64, min_count: int = 100):
+    def __init__(self, merge_radius: float = 2.0, reg: float = 1e-3, max_per_label: int = 64, min_count: int = 100):
         self.merge_radius = merge_radius
         self.reg = reg
         self.max_per_label = max_per_label
