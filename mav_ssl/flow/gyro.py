@@ -12,7 +12,10 @@ integrated with the first two Magnus terms
     theta = h (wa + wb) / 2 + h**2 / 12 * (wa x wb),    R_step = exp([theta]x),
 
 which is exact up to O(h**5) for linearly varying rates (the midpoint rule alone, the first term,
-is O(h**3) per step and is what "midpoint/exponential map" integration means).
+is O(h**3) per step and is what "midpoint/exponential map" integration means). The steps are
+composed as unit quaternions. What remains is the error of taking the true rates as piecewise
+linear between samples: second order in the gyro period (tests: ~1.5e-5 rad per 33 ms frame
+interval at 200 Hz for rates up to 3 rad/s).
 """
 from __future__ import annotations
 

@@ -452,6 +452,7 @@ class CornerTracker:
         flow = (p1 - p0).astype(np.float32)
         n = len(p0)
         valid = n >= self.min_tracks
-        reason = "" if valid else f"too few tracks: {n} of {n_det} passed the forward-backward check (< {self.min_tracks})"
+        reason = "" if valid else (
+            f"too few tracks: {n} of {n_det} passed the forward-backward check (< {self.min_tracks})")
         return FlowTracks(p0.astype(np.float32), p1.astype(np.float32), flow, fb, n_det, float(t0_s),
                           float(t1_s), bool(valid), reason)
