@@ -223,11 +223,10 @@ def _summary(counts):
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,
-             params=None, model_kw: dict | None = None, gibbs_sweeps: int = 60) -> dict:
+             params=None, model_kw: dict | None = None, gibbs_sweeps: int = 60, radii=(1.0, 2.0)) -> dict:
     """Run every method on one scenario; returns the JSON-able result dict."""
-    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, labelled_gaussians
-    from ..surfaces.gaussians import GaussianSet
-    from ..surfaces.mrf import energy, gibbs_anneal
+    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model
+    from ..surfaces.mrf import gibbs_anneal
     from ..surfaces.world_model import WorldModel
 
     params = params or SurfaceParams()
@@ -243,12 +242,12 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     cues_train = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_train)]
     cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
 
-    sets, labs = zip(*[labelled_gaussians(f, p.ground0) for f, p in zip(fr_train, train)])
-    wm = WorldModel(**model_kw).fit(GaussianSet.concat(sets), np.concatenate(labs))
+    wm, cv_scores = fit_world_model(fr_train, [p.ground0 for p in train], radii=radii, params=params, model_kw=model_kw)
     clf = SurfaceClassifier(wm, params)
 
     out = {"scenario": scenario_name, "motion_source": source, "n_gaussians": wm.n_gaussians,
-           "n_ground_gaussians": int((wm.label_ == 1).sum()), "methods": {}}
+           "n_ground_gaussians": int((wm.label_ == 1).sum()), "merge_radius": wm.merge_radius,
+           "merge_radius_cv_J": {str(k): v for k, v in cv_scores.items()}, "methods": {}}
     energy_gap = []
     rng = np.random.default_rng(seed)
     for split, frames, pairs, cues in (("train", fr_train, train, cues_train), ("test", fr_test, test, cues_test)):
@@ -270,9 +269,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     # self-supervised: 2 labelled images, then the motion cue teaches the model on the training pairs
     k = int(n_labelled_ssl)
     wm_s = WorldModel(**model_kw)
-    if k > 0:
-        s2, l2 = zip(*[labelled_gaussians(f, p.ground0) for f, p in zip(fr_train[:k], train[:k])])
-        wm_s.fit(GaussianSet.concat(s2), np.concatenate(l2))
+    if k > 0:  # R chosen by CV on the k labelled images alone (folds of one image)
+        wm_s, _ = fit_world_model(fr_train[:k], [p.ground0 for p in train[:k]], radii=radii, params=params, model_kw=model_kw)
     clf_s = SurfaceClassifier(wm_s, params)
     added = 0
     for f, (cue, _) in zip(fr_train, cues_train):
@@ -304,28 +302,45 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         out["motion_cue"]["bumps"] = len(bumped)
         out["motion_cue"]["bumps_rejected"] = int(sum(1 for i in bumped if not allc[i][0].valid))
         out["motion_cue"]["clean_rejected"] = int(sum(1 for i in range(len(allc)) if i not in bumped and not allc[i][0].valid))
+    m = out["methods"]
+    J = {k: m[k]["test"]["tpr"] - m[k]["test"]["fpr"] for k in ("world_model", "mrf", "mrf_motion", "self_supervised")}
+    out["acceptance"] = {
+        "youden_J_test": J,
+        "mrf_test_tpr>=0.95_and_fpr<=0.05": bool(m["mrf"]["test"]["tpr"] >= 0.95 and m["mrf"]["test"]["fpr"] <= 0.05),
+        "mrf_beats_world_model(J)": bool(J["mrf"] > J["world_model"]),
+        "mrf_motion_beats_mrf(J)": bool(J["mrf_motion"] > J["mrf"]),
+        "graphcut_never_above_gibbs": out["graphcut_vs_gibbs"]["graphcut_above_gibbs"] == 0,
+    }
     out["time_s"] = {"render": t_render, "total": time.perf_counter() - t_start}
     return out
 
 
-def measure_fps(pairs, camera, plane, clf, source: str, n: int = 20) -> dict:
-    """Frames per second of the classifier (describe + world model + graph cut) on one thread, and
-    with the motion cue (tracking, FOE check, expected motion, similarity) included."""
+def measure_fps(pairs, camera, plane, clf, source: str, n: int = 10) -> dict:
+    """Frame rate of the classifier (describe + world model + graph cut) on one thread, and with the
+    motion cue (tracking, FOE check, expected motion, similarity) included.
+
+    OpenCV and BLAS are limited to one thread; ``fps`` is from the process's CPU time, which does
+    not count the time other processes on a shared machine take (``fps_wall`` does).
+    """
+    from threadpoolctl import threadpool_limits
+
     cv2.setNumThreads(1)
     sel = pairs[: max(1, min(n, len(pairs)))]
-    clf.classify(sel[0].image0)
-    t0 = time.perf_counter()
-    for p in sel:
-        clf.classify(p.image0)
-    t_plain = (time.perf_counter() - t0) / len(sel)
-    t0 = time.perf_counter()
-    for p in sel:
-        f = clf.describe(p.image0)
-        cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source)
-        clf.classify(frame=f, motion=cue)
-    t_motion = (time.perf_counter() - t0) / len(sel)
-    return {"fps": 1.0 / t_plain, "fps_with_motion": 1.0 / t_motion, "ms_per_frame": 1e3 * t_plain,
-            "ms_per_frame_with_motion": 1e3 * t_motion, "frames": len(sel), "size": [camera.width_px, camera.height_px]}
+    with threadpool_limits(1):
+        clf.classify(sel[0].image0)
+        c0, w0 = time.process_time(), time.perf_counter()
+        for p in sel:
+            clf.classify(p.image0)
+        cpu, wall = (time.process_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
+        c0, w0 = time.process_time(), time.perf_counter()
+        for p in sel:
+            f = clf.describe(p.image0)
+            cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source)
+            clf.classify(frame=f, motion=cue)
+        cpu_m, wall_m = (time.process_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
+    return {"fps": 1.0 / cpu, "fps_wall": 1.0 / wall, "fps_with_motion": 1.0 / cpu_m, "fps_with_motion_wall": 1.0 / wall_m,
+            "ms_per_frame": 1e3 * cpu, "ms_per_frame_with_motion": 1e3 * cpu_m, "frames": len(sel),
+            "size": [camera.width_px, camera.height_px]}
 
 
 def add_arguments(parser) -> None:
@@ -357,13 +372,10 @@ def run(args) -> dict:
             _log(f"  {meth:16s} test TPR {te['tpr']:.4f} FPR {te['fpr']:.4f}")
     # speed on the landing field's frames (downward camera, the product's case)
     camera, plane, pairs = make_pairs(names[0], "test", 10, args.seed + 1)
-    from ..surfaces.pipeline import labelled_gaussians
-    from ..surfaces.gaussians import GaussianSet
+    from ..surfaces.pipeline import fit_world_model
 
-    clf = SurfaceClassifier(WorldModel(), SurfaceParams())
-    frs = [clf.describe(p.image0) for p in pairs[:4]]
-    sets, labs = zip(*[labelled_gaussians(f, p.ground0) for f, p in zip(frs, pairs[:4])])
-    clf.world_model.fit(GaussianSet.concat(sets), np.concatenate(labs))
+    frs = [SurfaceClassifier(WorldModel()).describe(p.image0) for p in pairs[:4]]
+    clf = SurfaceClassifier(fit_world_model(frs, [p.ground0 for p in pairs[:4]], radii=(2.0,))[0], SurfaceParams())
     source = "odometry" if names[0] == "corridor" else "flowfit"
     sp = measure_fps(pairs, camera, plane, clf, source, n=10)
     sp["scenario"] = names[0]

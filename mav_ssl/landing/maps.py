@@ -11,15 +11,17 @@ Rule (conservative, documented in docs/surfaces.md):
 
 1. each source becomes an obstacle belief in [0, 1]: appearance ``b_a = σ((ε̂ - ε_thr) / ε_scale)``
    (logistic: 0.5 at the roughness threshold), surfaces ``b_s = 1 - p_ground``;
-2. the appearance belief is shrunk toward "don't know" (0.5) by its uncertainty:
-   ``b_a' = 0.5 + (1 - H / H_max)(b_a - 0.5)``;
-3. the fused belief is the **maximum**: a place is as unsafe as the more pessimistic source says
-   (a confident obstacle from either map cannot be outvoted by the other, unlike an average);
-4. the uncertainty ``u = 1 - |2 b' - 1|``, the largest over the sources (0 = certain, 1 = no
-   idea), raises the cost:
-   ``cost = b + w_u · u · (1 - b)`` ∈ [0, 1], non-decreasing in b and in u;
+2. the appearance learner's uncertainty ``h = H / H_max`` discounts its belief toward the other
+   source's (toward 0.5 when it is alone): ``b_a' = (1 - h) b_a + h b_s`` — a learner that does not
+   know neither vetoes nor certifies;
+3. the fused belief is the **maximum** ``b = max(b_a', b_s)``: a place is as unsafe as the more
+   pessimistic (confident) source says; a confident obstacle in either map cannot be averaged away;
+4. cost ``c = b + w_u (1 - |2b - 1|)(1 - b)`` (doubt about the fused belief costs), then
+   ``cost = c + w_h h (1 - c)`` (the learner's doubt costs): in [0, 1], non-decreasing in ε̂, in
+   1 - p_ground and in h (h: for a fixed b; on the safe side, where b_a <= b_s, b does not
+   depend on h) — w_u <= 0.5 keeps c monotone in b;
 5. ``safe = (b < unsafe_belief) & (cost <= max_cost)``, optionally eroded by the vehicle's
-   footprint (``footprint_safe``): the landing-site choice picks among safe pixels by cost.
+   footprint (``footprint_safe``); the landing-site choice picks among safe pixels by cost.
 """
 from __future__ import annotations
 
@@ -40,7 +42,7 @@ class LandingMaps:
     cost : (H, W) float32 in [0, 1], landing cost (0 best).
     safe : (H, W) bool, acceptable landing pixels.
     obstacle_belief : (H, W) float32 in [0, 1], fused belief b.
-    uncertainty : (H, W) float32 in [0, 1], u.
+    uncertainty : (H, W) float32 in [0, 1], max(1 - |2b - 1|, h).
     sources : names of the maps used ("appearance", "surfaces").
     """
 
@@ -60,10 +62,6 @@ def roughness_belief(roughness, threshold_px: float, scale_px: float) -> np.ndar
     return np.where(np.isfinite(r), b, 0.5).astype(np.float32)
 
 
-def _uncertainty(b: np.ndarray) -> np.ndarray:
-    return 1.0 - np.abs(2.0 * b - 1.0)
-
-
 def fuse_landing_maps(
     roughness=None,
     ground_prob=None,
@@ -73,6 +71,7 @@ def fuse_landing_maps(
     roughness_scale_px: float = 0.25,
     max_entropy: float = np.log(2.0),
     uncertainty_weight: float = 0.5,
+    entropy_weight: float = 0.5,
     unsafe_belief: float = 0.5,
     max_cost: float = 0.6,
 ) -> LandingMaps:
@@ -85,40 +84,51 @@ def fuse_landing_maps(
     entropy : scalar or (H, W) entropy of the appearance learner (nats), or None (= certain).
     roughness_threshold_px, roughness_scale_px : the logistic of step 1.
     max_entropy : H_max, the entropy of "no idea" (log of the number of classes; 2 → log 2).
-    uncertainty_weight : w_u.
+    uncertainty_weight : w_u in [0, 0.5].
+    entropy_weight : w_h in [0, 1].
     unsafe_belief : belief at and above which a pixel is unsafe.
     max_cost : cost above which a pixel is unsafe.
     """
     if roughness is None and ground_prob is None:
         raise ValueError("fuse_landing_maps needs a roughness map, a ground probability map, or both")
-    if not 0.0 <= uncertainty_weight <= 1.0:
-        raise ValueError(f"uncertainty_weight must be in [0, 1], got {uncertainty_weight}")
+    if not 0.0 <= uncertainty_weight <= 0.5:
+        raise ValueError(f"uncertainty_weight must be in [0, 0.5] (cost monotone in belief), got {uncertainty_weight}")
     if not max_entropy > 0:
         raise ValueError(f"max_entropy must be > 0, got {max_entropy}")
-    beliefs, names = [], []
-    if roughness is not None:
-        b_a = roughness_belief(roughness, roughness_threshold_px, roughness_scale_px).astype(np.float64)
-        if entropy is not None:
-            conf = 1.0 - np.clip(np.asarray(entropy, dtype=np.float64) / max_entropy, 0.0, 1.0)
-            conf = np.where(np.isfinite(conf), conf, 0.0)
-            b_a = 0.5 + conf * (b_a - 0.5)
-        beliefs.append(b_a)
-        names.append("appearance")
+    if not 0.0 <= entropy_weight <= 1.0:
+        raise ValueError(f"entropy_weight must be in [0, 1], got {entropy_weight}")
+    b_s = None
+    shapes = set()
     if ground_prob is not None:
         p = np.asarray(ground_prob, dtype=np.float64)
-        if np.any(p[np.isfinite(p)] < 0) or np.any(p[np.isfinite(p)] > 1):
+        fin = p[np.isfinite(p)]
+        if np.any(fin < 0) or np.any(fin > 1):
             raise ValueError("ground_prob must lie in [0, 1]")
-        beliefs.append(np.where(np.isfinite(p), 1.0 - p, 0.5))
-        names.append("surfaces")
-    shapes = {np.shape(b) for b in beliefs}
+        b_s = np.where(np.isfinite(p), 1.0 - p, 0.5)
+        shapes.add(p.shape)
+    if roughness is not None:
+        shapes.add(np.shape(roughness))
     if len(shapes) != 1 or len(next(iter(shapes))) != 2:
         raise ValueError(f"maps must be (H, W) and of one size, got {sorted(shapes)}")
-    B = np.stack(beliefs)
-    b = B.max(0)
-    u = _uncertainty(B).max(0)
-    cost = b + uncertainty_weight * u * (1.0 - b)
+    h = 0.0
+    if roughness is not None:
+        r = np.asarray(roughness, dtype=np.float64)
+        b_a = roughness_belief(r, roughness_threshold_px, roughness_scale_px).astype(np.float64)
+        if entropy is not None:
+            h = np.clip(np.asarray(entropy, dtype=np.float64) / max_entropy, 0.0, 1.0)
+            h = np.where(np.isfinite(h), h, 1.0)
+        b_a = (1.0 - h) * b_a + h * (b_s if b_s is not None else 0.5)
+    names = tuple(n for n, m in (("appearance", roughness), ("surfaces", ground_prob)) if m is not None)
+    if roughness is not None and b_s is not None:
+        b = np.maximum(b_a, b_s)
+    else:
+        b = b_a if roughness is not None else b_s
+    doubt = 1.0 - np.abs(2.0 * b - 1.0)
+    c = b + uncertainty_weight * doubt * (1.0 - b)
+    cost = c + entropy_weight * h * (1.0 - c)
+    u = np.maximum(doubt, h)
     safe = (b < unsafe_belief) & (cost <= max_cost)
-    return LandingMaps(cost.astype(np.float32), safe, b.astype(np.float32), u.astype(np.float32), tuple(names))
+    return LandingMaps(cost.astype(np.float32), safe, b.astype(np.float32), np.broadcast_to(u, b.shape).astype(np.float32), names)
 
 
 def footprint_safe(safe: np.ndarray, radius_px: float) -> np.ndarray:

@@ -36,7 +36,8 @@ from .motion import MotionCue
 from .superpixels import RegionGraph, Superpixels, region_graph, segment
 from .world_model import GROUND, OBSTACLE, WorldModel
 
-__all__ = ["SurfaceParams", "RegionFrame", "SurfaceMap", "SurfaceClassifier", "describe", "sobel_magnitude", "labelled_gaussians"]
+__all__ = ["SurfaceParams", "RegionFrame", "SurfaceMap", "SurfaceClassifier", "describe", "sobel_magnitude",
+           "labelled_gaussians", "fit_world_model"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,9 @@ class SurfaceParams:
     confidence_cap : π_i is clipped to this (energy units): one very distant Gaussian must not
         make a superpixel immune to its neighbours.
     prob_temperature : T_p of the ground probability.
+    min_inconsistency : o_i below this gives no obstacle evidence, above it counts as
+        ``(o - o_min) / (1 - o_min)``: ground next to an obstacle is partly occluded or uncovered
+        by the obstacle's parallax, so a small inconsistent fraction is expected on ground too.
     weighting : "paper" (eqs. 4, 6 as written: one vote per superpixel and per edge) or "area"
         (the field scaled by the region's size over the mean size, each edge weight by its
         boundary length over the mean: the energy then approximates a pixel-level MRF, so a few
@@ -68,6 +72,7 @@ class SurfaceParams:
     confidence_cap: float = 20.0
     prob_temperature: float = 1.0
     weighting: str = "area"
+    min_inconsistency: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,7 +194,8 @@ class SurfaceClassifier:
         pi = np.minimum(cls.confidence, p.confidence_cap)
         h = pi * cls.label
         if motion is not None and motion.valid:
-            h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * motion.inconsistent
+            o = np.maximum(motion.inconsistent - p.min_inconsistency, 0.0) / (1.0 - p.min_inconsistency)
+            h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * o
         w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
         if p.weighting == "area":
             h = h * (frame.counts / max(frame.counts.mean(), 1.0))
@@ -283,3 +289,57 @@ class SurfaceClassifier:
         cnt, mu, C = region_gaussians(fr.features, fr.superpixels.labels, fr.superpixels.n)
         self.world_model.partial_fit(GaussianSet(cnt[idx], mu[idx], C[idx]), lab[idx])
         return int(idx.size)
+
+
+def fit_world_model(frames, ground_masks, radii=(1.0, 2.0), params: SurfaceParams | None = None,
+                    model_kw: dict | None = None, n_folds: int = 2):
+    """D-Fusion world model from labelled images, with the merge radius R chosen by cross-validation.
+
+    R trades specificity for generalisation (small R: many tight Gaussians; large R: few broad
+    ones) and the best value depends on the environment, so it is picked on the calibration set
+    itself: images are split into ``n_folds`` interleaved folds, a model is fitted on the others and
+    the MRF classification of the held-out fold scored by pooled Youden J = TPR - FPR (ground
+    pixels); the best R (ties → larger, fewer Gaussians) is refitted on every image.
+
+    Parameters
+    ----------
+    frames : sequence of :class:`RegionFrame` (from :func:`describe`).
+    ground_masks : matching (H, W) bool ground truth.
+    radii : candidate R values.
+
+    Returns
+    -------
+    (WorldModel, {R: J})
+    """
+    frames, masks = list(frames), list(ground_masks)
+    if len(frames) != len(masks) or not frames:
+        raise ValueError(f"need as many masks as frames (and at least one), got {len(frames)} and {len(masks)}")
+    model_kw = dict(model_kw or {})
+    model_kw.pop("merge_radius", None)
+    labelled = [labelled_gaussians(f, m) for f, m in zip(frames, masks)]
+
+    def fit(idx, R):
+        return WorldModel(merge_radius=R, **model_kw).fit(
+            GaussianSet.concat([labelled[i][0] for i in idx]), np.concatenate([labelled[i][1] for i in idx]))
+
+    scores = {}
+    k = min(n_folds, len(frames))
+    if k >= 2 and len(radii) > 1:
+        folds = [list(range(j, len(frames), k)) for j in range(k)]
+        for R in radii:
+            tp = fp = P = N = 0
+            for j, held in enumerate(folds):
+                rest = [i for f in folds[:j] + folds[j + 1:] for i in f]
+                clf = SurfaceClassifier(fit(rest, R), params)
+                for i in held:
+                    pred = clf.classify(frame=frames[i]).ground_mask
+                    truth = np.asarray(masks[i], bool)
+                    tp += np.count_nonzero(pred & truth)
+                    fp += np.count_nonzero(pred & ~truth)
+                    P += np.count_nonzero(truth)
+                    N += truth.size - np.count_nonzero(truth)
+            scores[float(R)] = tp / max(P, 1) - fp / max(N, 1)
+        best = max(sorted(scores), key=lambda r: (round(scores[r], 6), r))
+    else:
+        best = float(radii[-1] if len(radii) else WorldModel().merge_radius)
+    return fit(range(len(frames)), best), scores
