@@ -118,13 +118,16 @@ def test_similarity_and_zeta_separate_moving_patch_from_ground():
     g0_flat = g0.copy()
     g0_flat[150:200, 200:260] = 128  # textureless region in frame 0
     g1[150:200, 206:266] = 128
-    labels = np.zeros((240, 320), int)
+    labels = np.full((240, 320), 3)  # 3: the rest (borders, edges of the squares)
+    labels[10:70, 10:90] = 0  # plain textured ground, away from everything
     labels[80:140, 94:154] = 1  # frame-0 pixels whose prediction lands in the square
     labels[154:196, 204:256] = 2  # the flat square's interior (patch windows of radius 3 stay inside)
-    cue = motion_cue(g0_flat, g1, mx.astype(np.float32), my.astype(np.float32), labels, 3, threshold=8.0, sigma_min=6.0)
+    cue = motion_cue(g0_flat, g1, mx.astype(np.float32), my.astype(np.float32), labels, 4, threshold=4.0, sigma_min=6.0)
     assert cue.valid
-    assert cue.zeta[0] > 0.8 and cue.inconsistent[0] < 0.05
+    assert cue.zeta[0] > 0.9 and cue.inconsistent[0] < 0.05
     assert cue.inconsistent[1] > 0.5 and cue.zeta[1] < 0.3
     assert abs(cue.evidence[2]) < 0.05  # flat: neither
+    with pytest.raises(ValueError, match="sigma_min"):
+        motion_cue(g0, g1, mx, my, labels, 4, threshold=8.0, sigma_min=6.0)
     s, tex = patch_similarity(g0, g0)
     np.testing.assert_allclose(s, tex, rtol=1e-3, atol=1e-2)  # identical patches: ncc = 1

@@ -350,7 +350,7 @@ def motion_cue(
     labels: np.ndarray,
     n_regions: int,
     threshold: float = 8.0,
-    sigma_min: float = 6.0,
+    sigma_min: float = 12.0,
     radius_px: int = 3,
     ground_flow_px: np.ndarray | None = None,
     flow_ref_px: float = 4.0,
@@ -364,7 +364,9 @@ def motion_cue(
     map_x, map_y : (H, W) float32 predicted frame-1 pixel positions of frame-0 pixels.
     labels : (H, W) int superpixels of frame 0, 0 .. n_regions-1.
     threshold : T, similarity threshold (grey levels).
-    sigma_min : texture (grey levels) above which a dissimilar patch counts as obstacle evidence.
+    sigma_min : texture (grey levels) above which a dissimilar patch counts as obstacle evidence;
+        must be >= threshold, since a perfectly matching patch has s = its texture and would
+        otherwise count as inconsistent (default 1.5 T: only where even ncc = 0.67 would pass).
     radius_px : patch half-size.
     ground_flow_px : optional (H, W) translational ground flow (px), e.g.
         ``hypot(map_x - rot_x, map_y - rot_y)`` with :func:`rotation_map`. Agreement only says
@@ -375,6 +377,8 @@ def motion_cue(
         unweighted fraction).
     flow_ref_px : the translational flow at which agreement counts fully.
     """
+    if sigma_min < threshold:
+        raise ValueError(f"sigma_min={sigma_min} must be >= threshold={threshold}")
     g0 = np.asarray(gray0)
     H, W = g0.shape
     warped = cv2.remap(np.asarray(gray1), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
