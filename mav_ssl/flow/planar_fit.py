@@ -57,6 +57,7 @@ test on signed residuals.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,9 +159,11 @@ def _solve_linear_samples(xs, ys, fus, fvs, min_ratio: float):
     out = []
     for f in (fus, fvs):
         df1, df2 = f[:, 1] - f[:, 0], f[:, 2] - f[:, 0]
-        p1 = (df1 * dy2 - df2 * dy1) * inv
-        p2 = (dx1 * df2 - dx2 * df1) * inv
-        out.append(np.stack([f[:, 0] - p1 * xs[:, 0] - p2 * ys[:, 0], p1, p2], axis=1))
+        P = np.empty((len(f), 3))
+        P[:, 1] = (df1 * dy2 - df2 * dy1) * inv
+        P[:, 2] = (dx1 * df2 - dx2 * df1) * inv
+        P[:, 0] = f[:, 0] - P[:, 1] * xs[:, 0] - P[:, 2] * ys[:, 0]
+        out.append(P)
     return out[0], out[1], ok
 
 
@@ -185,7 +188,7 @@ def _ls_fit(phi: np.ndarray, F: np.ndarray, min_ratio: float):
     if len(phi) < phi.shape[1]:
         return None
     norms = np.sqrt(np.einsum("ij,ij->j", phi, phi))
-    if not np.all(norms > 0):
+    if not norms.min() > 0:
         return None
     phin = phi / norms
     try:
@@ -193,7 +196,7 @@ def _ls_fit(phi: np.ndarray, F: np.ndarray, min_ratio: float):
     except np.linalg.LinAlgError:
         return None
     vif = np.diag(G_inv)
-    if not (np.all(np.isfinite(vif)) and vif.max() <= 1.0 / min_ratio**2 and vif.min() > 0):
+    if not (vif.max() <= 1.0 / min_ratio**2 and vif.min() > 0):  # NaN fails both comparisons
         return None
     params = (G_inv @ (phin.T @ F)) / norms[:, None]
     std = np.sqrt(vif) / norms
@@ -216,11 +219,40 @@ def _model_coeffs(theta: np.ndarray, wx: float, wy: float, quadratic: bool) -> t
     return np.array(g), np.array(J)
 
 
+def _solve_surface_linear(pu, pv, su, sv, max_slope_std: float):
+    """:func:`_solve_surface` for the linear model, on Python floats (the 3x3 normal equations in
+    closed form: numpy's per-call overhead would cost more than the arithmetic)."""
+    wx, wy = -float(pu[0]), -float(pv[0])
+    o1, o2, o3, o4 = float(pu[1]), float(pu[2]), float(pv[1]), float(pv[2])
+    q1, q2, q3, q4 = (1.0 / float(v) ** 2 for v in (su[1], su[2], sv[1], sv[2]))
+    # Rows (a, b, ωz): pu1 = [wx, 0, 1], pu2 = [0, wx, 0], pv1 = [wy, 0, 0], pv2 = [0, wy, 1].
+    a00, a11, a22 = q1 * wx * wx + q3 * wy * wy, q2 * wx * wx + q4 * wy * wy, q1 + q4
+    a02, a12 = q1 * wx, q4 * wy
+    r0, r1, r2 = q1 * wx * o1 + q3 * wy * o3, q2 * wx * o2 + q4 * wy * o4, q1 * o1 + q4 * o4
+    c00, c11, c22 = a11 * a22 - a12 * a12, a00 * a22 - a02 * a02, a00 * a11  # cofactors (a01 = 0)
+    c01, c02, c12 = a02 * a12, -a11 * a02, -a00 * a12
+    det = a00 * c00 + a02 * c02
+    scale = a00 * a11 * a22
+    if not (scale > 0 and det > 1e-12 * scale):  # no ventral flow: a and b not in the equations
+        wz_flat = (q1 * o1 + q4 * o4) / (q1 + q4)
+        return np.array([np.nan, np.nan, wz_flat]), np.full(2, np.inf), False
+    a = (c00 * r0 + c01 * r1 + c02 * r2) / det
+    b = (c01 * r0 + c11 * r1 + c12 * r2) / det
+    wz = (c02 * r0 + c12 * r1 + c22 * r2) / det
+    slope_std = np.array([math.sqrt(c00 / det) / (1.0 + a * a), math.sqrt(c11 / det) / (1.0 + b * b)])
+    if not slope_std.max() <= max_slope_std:
+        wz_flat = (q1 * o1 + q4 * o4) / (q1 + q4)
+        return np.array([np.nan, np.nan, wz_flat]), np.full(2, np.inf), False
+    return np.array([a, b, wz]), slope_std, True
+
+
 def _solve_surface(pu, pv, su, sv, quadratic: bool, max_slope_std: float):
     """(a, b, ωz), slope standard errors and observability from the fitted coefficients.
 
     ``su, sv``: standard errors of ``pu, pv`` (normalised units per frame).
     """
+    if not quadratic:
+        return _solve_surface_linear(pu, pv, su, sv, max_slope_std)
     wx, wy = -pu[0], -pv[0]
     if quadratic:
         obs = np.array([pu[1], pu[2], pv[1], pv[2], pu[3], pu[4], pv[3], pv[4]])
@@ -255,7 +287,7 @@ def _solve_surface(pu, pv, su, sv, quadratic: bool, max_slope_std: float):
     ab_std = np.full(2, np.inf) if cov is None else np.sqrt(np.maximum(np.diag(cov)[:2], 0.0))
     # Slope standard error in angle: d(atan a) = da / (1 + a²).
     slope_std = ab_std / (1.0 + theta[:2] ** 2)
-    observable = bool(np.all(np.isfinite(slope_std)) and np.all(slope_std <= max_slope_std))
+    observable = bool(slope_std.max() <= max_slope_std)  # False for NaN and inf too
     if not observable:
         # Without slope information the only sound divergence is the flat one (a = b = 0).
         wz_flat = np.sum(w[[0, 3]] ** 2 * obs[[0, 3]]) / np.sum(w[[0, 3]] ** 2)
@@ -296,7 +328,8 @@ def fit_planar_flow(
         (removing it would leave the model undetermined).
     max_slope_std_rad : slope reported only if its standard error is at most this.
     flow_noise_px : floor of the flow noise used for the slope's standard error (tracker accuracy).
-    rng : seed or ``numpy.random.Generator`` for the sampling.
+    rng : seed or ``numpy.random.Generator`` for the sampling. In a loop pass one Generator,
+        seeded once: building a new one per frame costs ~50 µs (and None is not reproducible).
 
     Returns
     -------
@@ -341,8 +374,9 @@ def fit_planar_flow(
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     x = (pts[:, 0] - cx) / fx
     y = (pts[:, 1] - cy) / fy
-    fu = flow[:, 0] / fx
-    fv = flow[:, 1] / fy
+    fxy = np.array([fx, fy])
+    fuv = flow / fxy  # (N, 2) normalised flow per frame
+    fu, fv = fuv[:, 0], fuv[:, 1]
     phi_u, phi_v = _designs(x, y, model)
     linear = model == "linear"  # then phi_u is phi_v: one design, u and v as two right-hand sides
 
@@ -370,17 +404,18 @@ def fit_planar_flow(
     else:
         Pu = np.linalg.solve(Au[ok], fu[idx][..., None])[..., 0]  # (H, k)
         Pv = np.linalg.solve(Av[ok], fv[idx][..., None])[..., 0]
-    # Residuals (H, N) in px, by broadcasting over the k basis functions (cheaper than a tiny
-    # matmul here).
-    ru = fu[None, :] - Pu[:, :1]
-    rv = fv[None, :] - Pv[:, :1]
-    for j in range(1, k):
-        ru -= Pu[:, j : j + 1] * phi_u[None, :, j]
-        rv -= Pv[:, j : j + 1] * phi_v[None, :, j]
-    ru *= fx
-    rv *= fy
-    r2 = ru * ru
-    r2 += rv * rv
+    # Residuals of every corner under every hypothesis, (2, H, N) in px, in float32 (plenty for
+    # scoring; the refit below works in float64): one matmul per design.
+    flow32 = flow.T.astype(np.float32)  # (2, N) px
+    if linear:
+        P = np.concatenate([Pu * fx, Pv * fy]).astype(np.float32)  # (2H, k) px
+        R = (P @ phi_u.T.astype(np.float32)).reshape(2, len(Pu), n)
+    else:
+        R = np.stack([(Pu * fx).astype(np.float32) @ phi_u.T.astype(np.float32),
+                      (Pv * fy).astype(np.float32) @ phi_v.T.astype(np.float32)])
+    R -= flow32[:, None, :]
+    R *= R
+    r2 = R[0] + R[1]  # (H, N) squared residual length, px²
     T2 = float(threshold_px) ** 2
     score = np.minimum(r2, T2).sum(axis=1)  # MSAC
     best = int(np.argmin(score))
@@ -392,7 +427,7 @@ def fit_planar_flow(
         if n_in < k + 1:
             return FlowFit.invalid(f"no consensus: the best of {len(idx)} samples has {n_in} inliers", model, n, dt)
         if linear:
-            fit_uv = _ls_fit(phi_u[inliers], np.stack([fu[inliers], fv[inliers]], axis=1), min_sample_conditioning)
+            fit_uv = _ls_fit(phi_u[inliers], fuv[inliers], min_sample_conditioning)
             fits = None if fit_uv is None else ((fit_uv[0][:, 0], fit_uv[1], fit_uv[2]),
                                                 (fit_uv[0][:, 1], fit_uv[1], fit_uv[2]))
         else:
@@ -412,18 +447,21 @@ def fit_planar_flow(
             return FlowFit.invalid(
                 f"rank-deficient inlier set: without its most influential corner the {n_in} inliers "
                 f"do not determine the {model} model", model, n, dt)
-        # Residuals of ALL corners with the refit parameters (not those of any sample).
-        res_u = (fu - phi_u @ pu) * fx
-        res_v = (fv - phi_v @ pv) * fy
-        new_inliers = res_u**2 + res_v**2 <= T2
+        # Residuals of ALL corners with the refit parameters (not those of any sample), (N, 2) px.
+        if linear:
+            residuals = (fuv - phi_u @ fit_uv[0]) * fxy
+        else:
+            residuals = np.empty((n, 2))
+            residuals[:, 0] = (fu - phi_u @ pu) * fx
+            residuals[:, 1] = (fv - phi_v @ pv) * fy
+        new_inliers = np.einsum("ij,ij->i", residuals, residuals) <= T2
         if round_ == 1 or np.array_equal(new_inliers, inliers):
             break
         inliers = new_inliers  # `inliers` stays the set the final parameters were fit on
 
-    residuals = np.stack([res_u, res_v], axis=1)
     # Eq. (5): ε* = ε_u + ε_v, each the sum of absolute residuals over all tracked corners / N.
-    roughness = float(np.mean(np.abs(res_u)) + np.mean(np.abs(res_v)))
-    mean_flow = float(np.mean(np.hypot(flow[:, 0], flow[:, 1])))
+    roughness = float(np.abs(residuals).mean(axis=0).sum())
+    mean_flow = float(np.sqrt(np.einsum("ij,ij->i", flow, flow)).mean())
     roughness_rel = roughness / mean_flow if mean_flow > 0 else float("nan")
 
     # Flow noise for the weights and uncertainty of the surface solution.
