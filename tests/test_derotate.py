@@ -120,6 +120,7 @@ def test_gyro_buffer_matches_integrate_rates_and_interpolates():
 
 def test_gyro_buffer_rejects_bad_samples_and_counts_them():
     buf = GyroBuffer()
+    assert buf.integrate(0.0, 0.1).reason == "no gyro samples"
     assert buf.add(0.0, [0.0, 0.0, 0.1])
     assert not buf.add(0.01, [np.nan, 0.0, 0.0])
     assert not buf.add(0.0, [0.0, 0.0, 0.2])  # not after the newest
@@ -127,6 +128,9 @@ def test_gyro_buffer_rejects_bad_samples_and_counts_them():
     assert buf.add(0.02, [0.0, 0.0, 0.1])
     assert len(buf) == 2
     assert buf.rejected == {"non-finite": 1, "time not increasing": 2}
+    assert "backwards" in buf.integrate(0.02, 0.01).reason
+    assert not buf.integrate(np.nan, 0.01).valid
+    np.testing.assert_allclose(buf.integrate(0.0, 0.02).R_b0_b1, so3_exp(np.array([0.0, 0.0, 0.002])), atol=1e-15)
 
 
 def test_gyro_buffer_forgets_old_samples_but_keeps_recent_ones():

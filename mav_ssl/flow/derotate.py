@@ -160,8 +160,9 @@ def derotate(tracks: FlowTracks, R_b0_b1, camera: CameraModel) -> DerotatedFlow:
     R_c0_c1 = camera_rotation(R, camera.R_body_cam)
     # H = K R K^-1 applied in two steps (normalise, rotate the ray, re-project): the same map as
     # rotation_homography(), without inverting K and with distortion removed on the way in.
-    xy0 = camera.pixel_to_normalized(tracks.points0_px)
-    xy1 = camera.pixel_to_normalized(tracks.points1_px)
+    n = tracks.n_tracks
+    xy = camera.pixel_to_normalized(np.concatenate([tracks.points0_px, tracks.points1_px]))  # one call
+    xy0, xy1 = xy[:n], xy[n:]
     ray = xy1 @ R_c0_c1[:, :2].T + R_c0_c1[:, 2]  # (N, 3): R_c0_c1 @ (x1, y1, 1)
     z = ray[:, 2]
     if np.any(z <= 1e-9):

@@ -71,23 +71,40 @@ def _lerp_rows(t: np.ndarray, w: np.ndarray, tq: float) -> np.ndarray:
     return w[i - 1] + frac * (w[i] - w[i - 1])
 
 
-def _integrate_sorted(t: np.ndarray, w: np.ndarray, t0: float, t1: float) -> np.ndarray:
-    """Product of Magnus steps over knots [t0, samples in (t0, t1), t1]; t increasing, finite."""
-    i0 = np.searchsorted(t, t0, side="right")
-    i1 = np.searchsorted(t, t1, side="left")
-    tk = np.concatenate([[t0], t[i0:i1], [t1]])
-    wk = np.concatenate([_lerp_rows(t, w, t0)[None], w[i0:i1], _lerp_rows(t, w, t1)[None]], axis=0)
-    h = np.diff(tk)[:, None]
-    wa, wb = wk[:-1], wk[1:]
-    cross = np.stack([wa[:, 1] * wb[:, 2] - wa[:, 2] * wb[:, 1],
-                      wa[:, 2] * wb[:, 0] - wa[:, 0] * wb[:, 2],
-                      wa[:, 0] * wb[:, 1] - wa[:, 1] * wb[:, 0]], axis=1)
-    theta = h * (wa + wb) / 2.0 + (h * h / 12.0) * cross
+def _integrate_window(t: list, w: list, t0: float, t1: float) -> np.ndarray:
+    """Product of Magnus steps over knots [t0, samples in (t0, t1), t1].
+
+    ``t`` (M,) and ``w`` (M, 3) as Python lists: the few samples around one frame interval
+    (increasing, finite, covering [t0, t1] up to the hold margin). On Python floats: numpy's
+    per-call overhead would cost more than this arithmetic; the loop runs over gyro samples, never
+    over pixels or corners.
+    """
+    def rate_at(tq: float) -> list:
+        # Linear interpolation, holding the end values beyond the samples (like np.interp).
+        if tq <= t[0]:
+            return w[0]
+        if tq >= t[-1]:
+            return w[-1]
+        i = next(j for j in range(1, len(t)) if t[j] > tq)
+        f = (tq - t[i - 1]) / (t[i] - t[i - 1])
+        return [a + f * (b - a) for a, b in zip(w[i - 1], w[i])]
+
+    inside = [j for j in range(len(t)) if t0 < t[j] < t1]
+    tk = [t0] + [t[j] for j in inside] + [t1]
+    wk = [rate_at(t0)] + [w[j] for j in inside] + [rate_at(t1)]
+    theta = []
+    for k in range(len(tk) - 1):
+        h = tk[k + 1] - tk[k]
+        (ax, ay, az), (bx, by, bz) = wk[k], wk[k + 1]
+        c = h * h / 12.0  # second Magnus term: h²/12 (wa x wb)
+        theta.append((h * (ax + bx) / 2.0 + c * (ay * bz - az * by),
+                      h * (ay + by) / 2.0 + c * (az * bx - ax * bz),
+                      h * (az + bz) / 2.0 + c * (ax * by - ay * bx)))
     # Compose the steps as unit quaternions, in time order (R = R_1 R_2 ... R_S). A loop over
     # the handful of gyro samples in one frame interval, on Python floats: cheaper than numpy's
     # per-call overhead on 3-vectors, and not a loop over pixels or corners.
     qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
-    for tx, ty, tz in theta.tolist():
+    for tx, ty, tz in theta:
         ang = math.sqrt(tx * tx + ty * ty + tz * tz)
         c = math.cos(0.5 * ang)
         s = 0.5 - ang * ang / 48.0 if ang < 1e-4 else math.sin(0.5 * ang) / ang  # sin(ang/2)/ang
@@ -148,22 +165,27 @@ def integrate_rates(
     # One comparison checks both order and finiteness of the times (NaN compares False).
     if not np.all(t[1:] > t[:-1]) or not np.isfinite(t[0]) or not np.isfinite(t[-1]):
         return _invalid(t0, t1, "gyro sample times are not finite and increasing")
+    return _integrate_checked(t, w, t0, t1, max_extrapolation_s)
+
+
+def _integrate_checked(t: np.ndarray, w: np.ndarray, t0: float, t1: float, margin: float) -> RotationEstimate:
+    """:func:`integrate_rates` after the shape and time-order checks (``t`` increasing, finite)."""
     # Only the samples that shape the interval matter (the neighbours of its ends included): a bad
     # rate sample elsewhere in the buffer does not invalidate this interval.
     lo = max(int(np.searchsorted(t, t0, side="right")) - 1, 0)
     hi = min(int(np.searchsorted(t, t1, side="left")) + 1, len(t))
-    t, w = t[lo:hi], w[lo:hi]
-    if not np.all(np.isfinite(w)):
+    tw, ww = t[lo:hi].tolist(), w[lo:hi].tolist()
+    if not math.isfinite(math.fsum(v for row in ww for v in row)):
         return _invalid(t0, t1, "non-finite gyro rates in the interval")
-    if t0 < t[0] - max_extrapolation_s or t1 > t[-1] + max_extrapolation_s:
+    if t0 < tw[0] - margin or t1 > tw[-1] + margin:
         return _invalid(
             t0, t1,
-            f"gyro samples [{t[0]:.4f}, {t[-1]:.4f}] s do not cover [{t0:.4f}, {t1:.4f}] s "
-            f"(margin {max_extrapolation_s:g} s)")
+            f"gyro samples [{tw[0]:.4f}, {tw[-1]:.4f}] s do not cover [{t0:.4f}, {t1:.4f}] s "
+            f"(margin {margin:g} s)")
     if t1 == t0:
         return RotationEstimate(np.eye(3), t0, t1, 0, True, "")
-    n_inside = int(np.searchsorted(t, t1, side="left") - np.searchsorted(t, t0, side="right"))
-    return RotationEstimate(_integrate_sorted(t, w, t0, t1), t0, t1, n_inside + 2, True, "")
+    n_inside = sum(1 for v in tw if t0 < v < t1)
+    return RotationEstimate(_integrate_window(tw, ww, t0, t1), t0, t1, n_inside + 2, True, "")
 
 
 class GyroBuffer:
@@ -243,4 +265,12 @@ class GyroBuffer:
 
     def integrate(self, t0_s: float, t1_s: float) -> RotationEstimate:
         """Rotation ``R_b0_b1`` between two (frame) times; see :func:`integrate_rates`."""
-        return integrate_rates(self.t_s, self.rates_rad_s, t0_s, t1_s, max_extrapolation_s=self.max_extrapolation_s)
+        t0, t1 = float(t0_s), float(t1_s)
+        if not (math.isfinite(t0) and math.isfinite(t1)):
+            return _invalid(t0, t1, f"non-finite interval [{t0}, {t1}]")
+        if t1 < t0:
+            return _invalid(t0, t1, f"interval runs backwards: t1_s={t1} < t0_s={t0}")
+        if self._n == 0:
+            return _invalid(t0, t1, "no gyro samples")
+        # add() keeps the times finite and increasing: skip integrate_rates' O(M) order check.
+        return _integrate_checked(self.t_s, self.rates_rad_s, t0, t1, self.max_extrapolation_s)
