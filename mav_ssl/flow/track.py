@@ -99,23 +99,23 @@ def fast_scores(gray: np.ndarray, points_px: np.ndarray) -> np.ndarray:
     (N,) int16 scores.
     """
     p = np.rint(points_px).astype(np.intp)
-    xs = p[:, 0:1] + _CIRCLE16[None, :, 0]
-    ys = p[:, 1:2] + _CIRCLE16[None, :, 1]
-    ring = gray[ys, xs].astype(np.int16)  # (N, 16)
-    d = ring - gray[p[:, 1], p[:, 0]].astype(np.int16)[:, None]
-    # Minimum over each 9-long cyclic arc, for bright (d) and dark (-d) arcs at once, by doubling
-    # (min of 2, 4, 8, then 9 consecutive) on the cyclically extended ring: a few elementwise ops.
-    dd = np.concatenate([d, d[:, :8]], axis=1)  # (N, 24)
-    dd = np.concatenate([dd, -dd], axis=0)  # (2N, 24)
-    m2 = np.minimum(dd[:, :-1], dd[:, 1:])  # (2N, 23)
-    m4 = np.minimum(m2[:, :-2], m2[:, 2:])  # (2N, 21)
-    m8 = np.minimum(m4[:, :-4], m4[:, 4:])  # (2N, 17)
-    m9 = np.minimum(m8[:, :16], dd[:, 8:24])  # (2N, 16): arcs starting at 0..15
-    best = m9.max(axis=1)
-    n = len(p)
-    bright, dark = best[:n], best[n:]
+    flat = gray.ravel()
+    base = p[:, 1] * gray.shape[1] + p[:, 0]
+    offsets = _CIRCLE16[:, 1] * gray.shape[1] + _CIRCLE16[:, 0]
+    offsets = np.concatenate([offsets, offsets[:8]])  # cyclic extension: arcs wrap around
+    ring = flat[base[:, None] + offsets].astype(np.int16)  # (N, 24)
+    d = ring - flat[base].astype(np.int16)[:, None]
+    # Minimum over each 9-long cyclic arc by doubling (min of 2, 4, 8, then 9 consecutive), for
+    # bright (d) and dark (-d) arcs; the score is the best arc of either kind.
+    best = None
+    for dd in (d, -d):
+        m2 = np.minimum(dd[:, :-1], dd[:, 1:])  # (N, 23)
+        m4 = np.minimum(m2[:, :-2], m2[:, 2:])  # (N, 21)
+        m8 = np.minimum(m4[:, :-4], m4[:, 4:])  # (N, 17)
+        m9 = np.minimum(m8[:, :16], dd[:, 8:24]).max(axis=1)  # arcs starting at 0..15
+        best = m9 if best is None else np.maximum(best, m9)
     # OpenCV's score is the largest threshold that still passes the strict test (> t), one less.
-    return (np.maximum(bright, dark) - 1).astype(np.int16)
+    return (best - 1).astype(np.int16)
 
 
 def bucket_corners(points_px: np.ndarray, scores: np.ndarray, image_size: tuple[int, int],
