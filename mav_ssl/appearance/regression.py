@@ -10,14 +10,14 @@
 * ``solver="rls"``: recursive least squares with forgetting factor ``forgetting``
   (``P ← (P - k xᵀP)/γ``) on ``x = [q, 1]``, prior ``P₀ = I/alpha``.
 
-``KNNRoughnessRegressor``  k-nearest-neighbours on a bounded buffer (scikit-learn's
-KNeighborsRegressor refitted lazily), the paper's non-parametric alternative.  Not linear, so the
+``KNNRoughnessRegressor``  k-nearest-neighbours on a bounded buffer (brute force, equal to
+scikit-learn's KNeighborsRegressor), the paper's non-parametric alternative.  Not linear, so the
 fast dense map does not apply to it (the sliding-window baseline does).
 
 Both report their own held-out error as they learn, *prequentially*: every sample is predicted
 before it is learned, so each error is on data the model has not seen (``heldout_rmse_``, over the
-last ``error_window`` samples, and ``heldout_nrmse_`` = that divided by the range of the targets
-seen in the same window).
+last ``error_window`` samples, and ``heldout_nrmse_`` = that divided by the range of all targets
+seen, the paper's normalisation).
 """
 from __future__ import annotations
 
@@ -63,15 +63,19 @@ class _HeldOutMixin:
         self.heldout_rmse_ = float("nan")
         self.heldout_nrmse_ = float("nan")
         self.n_heldout_ = 0
+        self._y_lo, self._y_hi = np.inf, -np.inf
 
     def _error_scalars(self) -> dict:
         return {"err_i": self._err_i, "n_heldout": self.n_heldout_, "heldout_rmse": self.heldout_rmse_,
-                "heldout_nrmse": self.heldout_nrmse_}
+                "heldout_nrmse": self.heldout_nrmse_, "y_lo": getattr(self, "_y_lo", None),
+                "y_hi": getattr(self, "_y_hi", None)}
 
     def _restore_errors(self, arrays: dict, sc: dict):
         self._err_pred, self._err_true = arrays["err_pred"], arrays["err_true"]
         self._err_i, self.n_heldout_ = int(sc["err_i"]), int(sc["n_heldout"])
         self.heldout_rmse_, self.heldout_nrmse_ = float(sc["heldout_rmse"]), float(sc["heldout_nrmse"])
+        if sc.get("y_lo") is not None:
+            self._y_lo, self._y_hi = float(sc["y_lo"]), float(sc["y_hi"])
 
     def _record(self, y_pred: float, y_true: float):
         i = self._err_i % self._err_pred.size
@@ -79,10 +83,12 @@ class _HeldOutMixin:
         self._err_true[i] = y_true
         self._err_i += 1
         self.n_heldout_ += 1
+        self._y_lo = min(getattr(self, "_y_lo", np.inf), float(y_true))
+        self._y_hi = max(getattr(self, "_y_hi", -np.inf), float(y_true))
         ok = np.isfinite(self._err_pred)
         e = self._err_pred[ok] - self._err_true[ok]
         self.heldout_rmse_ = float(np.sqrt(np.mean(e * e)))
-        rng_y = float(np.ptp(self._err_true[ok]))
+        rng_y = self._y_hi - self._y_lo
         self.heldout_nrmse_ = self.heldout_rmse_ / rng_y if rng_y > 0 else float("nan")
 
 
@@ -100,6 +106,9 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         RLS forgetting factor γ in (0, 1]; the effective memory is about 1/(1-γ) samples.
     error_window : int, default 200
         Samples over which the prequential held-out error is computed.
+    gcv_every : int, default 25
+        Online, the GCV penalty is re-chosen every this many samples (and on every ``fit``); the
+        solves in between use the current ``alpha_`` (a GCV pass costs ~10 solves).
 
     Attributes
     ----------
@@ -107,12 +116,14 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
     n_features_in_ : int     n_samples_seen_ : int  heldout_rmse_, heldout_nrmse_ : float
     """
 
-    def __init__(self, solver="ridge", alpha="gcv", buffer_size=2000, forgetting=0.999, error_window=200):
+    def __init__(self, solver="ridge", alpha="gcv", buffer_size=2000, forgetting=0.999, error_window=200,
+                 gcv_every=25):
         self.solver = solver
         self.alpha = alpha
         self.buffer_size = buffer_size
         self.forgetting = forgetting
         self.error_window = error_window
+        self.gcv_every = gcv_every
 
     # ---------------------------------------------------------------- state
     def _validate(self):
@@ -179,9 +190,10 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             self._buffer_add(x, t)
             self.n_samples_seen_ += 1
             if record:
-                self._ridge_solve()
+                self._ridge_solve(select=self.n_samples_seen_ % max(int(self.gcv_every), 1) == 0
+                                  or self.n_samples_seen_ <= 3)
         if not record:
-            self._ridge_solve()
+            self._ridge_solve(select=True)
         return self
 
     def _rls_step(self, x, t):
@@ -215,7 +227,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self._Sy += t
         self._Syy += t * t
 
-    def _ridge_solve(self):
+    def _ridge_solve(self, select: bool = True):
         n = self._n_buf
         if n == 0:
             return
@@ -225,7 +237,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         b = self._Sxy - n * xm * ym
         yy = self._Syy - n * ym * ym
         A = 0.5 * (A + A.T)
-        if self.alpha == "gcv" and n > 2:
+        if self.alpha == "gcv" and n > 2 and select:
             evals, V = np.linalg.eigh(A)
             evals = np.maximum(evals, 0.0)
             c = V.T @ b
@@ -311,7 +323,6 @@ class KNNRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self.n_samples_seen_ = 0
         self._X = np.zeros((0, m))
         self._y = np.zeros(0)
-        self._model = None
         self._reset_errors()
 
     def fit(self, X, y):
@@ -336,17 +347,29 @@ class KNNRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self._X = np.concatenate([self._X, X])[-B:]
         self._y = np.concatenate([self._y, y])[-B:]
         self.n_samples_seen_ += X.shape[0]
-        self._model = None
 
     def predict(self, X) -> np.ndarray:
+        """Mean (or inverse-distance weighted mean) ε* of the k nearest stored histograms.
+
+        Brute force with one matrix product (the buffer is small): scikit-learn's
+        KNeighborsRegressor gives the same answers (tested) at ~50x the cost per online call.
+        """
         if getattr(self, "n_samples_seen_", 0) == 0:
             raise ValueError("this KNNRoughnessRegressor is not fitted yet")
         X = _as_2d(X, self.n_features_in_)
-        if self._model is None:
-            from sklearn.neighbors import KNeighborsRegressor
-            k = min(int(self.n_neighbors), self._X.shape[0])
-            self._model = KNeighborsRegressor(n_neighbors=k, weights=self.weights).fit(self._X, self._y)
-        return self._model.predict(X)
+        B = self._X
+        k = min(int(self.n_neighbors), B.shape[0])
+        d2 = (X * X).sum(1)[:, None] - 2.0 * X @ B.T + (B * B).sum(1)[None, :]
+        d2 = np.maximum(d2, 0.0)
+        idx = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < B.shape[0] else np.tile(np.arange(k), (len(X), 1))
+        dk = np.sqrt(np.take_along_axis(d2, idx, axis=1))
+        yk = self._y[idx]
+        if self.weights == "uniform":
+            return yk.mean(axis=1)
+        # as scikit-learn: a query at distance 0 from stored samples gets their mean
+        exact = dk == 0
+        w = np.where(exact.any(axis=1, keepdims=True), exact.astype(float), 1.0 / np.where(exact, 1.0, dk))
+        return (w * yk).sum(axis=1) / w.sum(axis=1)
 
     def save(self, path):
         return save_npz(path, "KNNRoughnessRegressor", self.get_params(),

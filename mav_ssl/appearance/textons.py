@@ -133,14 +133,16 @@ class TextonDictionary(BaseEstimator):
         yuv only: chroma difference (grey levels) that counts as one unit of feature.
     som_shape : (int, int) or None
         Map shape; None = the most square factorisation of ``n_textons``.
-    learning_rate : (float, float), default (0.5, 0.05)
+    learning_rate : (float, float), default (0.5, 0.005)
         η at the start and after ``decay_patches`` patches (SOM).
     sigma : (float, float) or None
         Neighbourhood width on the map, start and end, in map units; None = (max(som_shape)/2, 0.5).
     decay_patches : int, default 10000
         Patches over which η and σ decay (SOM); also the default ``min_patches``.
     tol : float, default 0.02
-        Freeze when at most this fraction of reservoir patches changed texton since the last check.
+        Freeze when at most this fraction of reservoir patches changed texton since the last check ...
+    patience : int, default 2
+        ... at ``patience`` consecutive checks.
     check_patches : int, default 2000
         Patches between convergence checks.
     min_patches, max_patches : int or None
@@ -172,7 +174,7 @@ class TextonDictionary(BaseEstimator):
 
     def __init__(self, n_textons=30, patch_px=6, method="som", color="gray", n_patches=100,
                  window_px=(160, 120), contrast_eps=8.0, chroma_scale=16.0, som_shape=None,
-                 learning_rate=(0.5, 0.05), sigma=None, decay_patches=10000, tol=0.02,
+                 learning_rate=(0.5, 0.005), sigma=None, decay_patches=10000, tol=0.02, patience=2,
                  check_patches=2000, min_patches=None, max_patches=None, init="pca", init_patches=300,
                  rng=None):
         self.n_textons = n_textons
@@ -188,6 +190,7 @@ class TextonDictionary(BaseEstimator):
         self.sigma = sigma
         self.decay_patches = decay_patches
         self.tol = tol
+        self.patience = patience
         self.check_patches = check_patches
         self.min_patches = min_patches
         self.max_patches = max_patches
@@ -273,6 +276,7 @@ class TextonDictionary(BaseEstimator):
         self.freeze_reason_ = ""
         self._snapshot = self.textons_.copy()
         self._next_check = int(self.check_patches)
+        self._n_calm = 0
         self._reservoir = np.empty((0, self.textons_.shape[1]), np.float32)
         self._build_scorer()
 
@@ -313,12 +317,13 @@ class TextonDictionary(BaseEstimator):
         return eta1 * T / t, float(s1)
 
     # ------------------------------------------------------------------ learning
-    def sample(self, image: np.ndarray, n_patches: int | None = None) -> _p.PatchSet:
-        """``n_patches`` (default ``self.n_patches``) random patches from the window of ``image``."""
+    def sample(self, image: np.ndarray, n_patches: int | None = None, window_px="default") -> _p.PatchSet:
+        """``n_patches`` (default ``self.n_patches``) random patches from a centred window of ``image``
+        (``window_px``: (w, h), None = whole image, default ``self.window_px``)."""
         self._validate()
         rng = self._ensure_rng()
         luma, chroma = _p.to_channels(image, self.color)
-        win = _p.central_window(luma.shape, self.window_px)
+        win = _p.central_window(luma.shape, self.window_px if window_px == "default" else window_px)
         ys, xs = _p.sample_positions(win, self.patch_px, int(n_patches or self.n_patches), rng)
         return _p.extract_patches(luma, chroma, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale)
 
@@ -345,8 +350,10 @@ class TextonDictionary(BaseEstimator):
             pending = np.concatenate([pending, X], axis=0)
             if pending.shape[0] < max(int(self.init_patches), int(self.n_textons)):
                 self._pending = pending  # not enough patches to start from yet
+                self.version_, self.frozen_, self.freeze_reason_ = 0, False, ""
+                self.n_patches_seen_ = 0
                 return self
-            del self._pending
+            self.__dict__.pop("_pending", None)
             self._init_state(self._initial_textons(pending))
             X = pending
         if self.frozen_:
@@ -393,7 +400,8 @@ class TextonDictionary(BaseEstimator):
         self._snapshot = self.textons_.copy()
         self._next_check = self.n_patches_seen_ + int(self.check_patches)
         min_p = self.decay_patches if self.min_patches is None else self.min_patches
-        if self.n_patches_seen_ >= min_p and self.change_ <= self.tol:
+        self._n_calm = self._n_calm + 1 if self.change_ <= self.tol else 0
+        if self.n_patches_seen_ >= min_p and self._n_calm >= int(self.patience):
             self.freeze("converged")
         elif self.max_patches is not None and self.n_patches_seen_ >= self.max_patches:
             self.freeze("max_patches")
@@ -413,6 +421,7 @@ class TextonDictionary(BaseEstimator):
         self._snapshot = self.textons_.copy()
         self._next_check = self.n_patches_seen_ + int(self.check_patches)
         self.change_ = float("nan")
+        self._n_calm = 0
         return self
 
     # ------------------------------------------------------------------ using it
@@ -435,10 +444,10 @@ class TextonDictionary(BaseEstimator):
         """Texton distribution of the given patches: (n_textons,) float64 summing to 1."""
         return texton_histogram(self.label_patches(patches), int(self.n_textons))
 
-    def transform(self, image: np.ndarray, n_patches: int | None = None) -> np.ndarray:
+    def transform(self, image: np.ndarray, n_patches: int | None = None, window_px="default") -> np.ndarray:
         """Texton distribution of ``image``: ``n_patches`` random patches of the window, (K,) float64."""
         self._check_fitted()
-        return self.histogram_patches(self.sample(image, n_patches))
+        return self.histogram_patches(self.sample(image, n_patches, window_px))
 
     def label_image(self, image: np.ndarray, stride_px: int = 1) -> TextonGrid:
         """Nearest texton of every patch on a grid of step ``stride_px`` over the whole image."""
@@ -472,7 +481,8 @@ class TextonDictionary(BaseEstimator):
                          "snapshot": self._snapshot},
                         {"version": self.version_, "n_patches_seen": self.n_patches_seen_,
                          "n_updates": self.n_updates_, "change": self.change_, "frozen": self.frozen_,
-                         "freeze_reason": self.freeze_reason_, "next_check": self._next_check})
+                         "freeze_reason": self.freeze_reason_, "next_check": self._next_check,
+                         "n_calm": self._n_calm})
 
     @classmethod
     def load(cls, path) -> "TextonDictionary":
@@ -489,5 +499,6 @@ class TextonDictionary(BaseEstimator):
         self.frozen_ = bool(sc["frozen"])
         self.freeze_reason_ = str(sc["freeze_reason"])
         self._next_check = int(sc["next_check"])
+        self._n_calm = int(sc["n_calm"])
         self._build_scorer()
         return self

@@ -35,13 +35,18 @@ def entropy_bits(proba: np.ndarray) -> np.ndarray:
     return -t.sum(axis=1)
 
 
-def otsu_threshold(values: np.ndarray, n_bins: int = 256) -> float:
+def otsu_threshold(values: np.ndarray, n_bins: int = 256, log: bool = False) -> float:
     """Threshold splitting 1-D values into two classes with maximal between-class variance (Otsu).
 
-    Used on the flow roughness ε* of the training frames to set ε̂_th without any ground truth.
+    ``log=True`` splits ``log(values)`` (positive values only) and returns the threshold in the
+    original unit: the right choice for the flow roughness ε*, whose flat-ground noise floor and
+    obstacle values lie decades apart.  Used on the training frames' ε* to set ε̂_th without
+    ground truth.
     """
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     v = v[np.isfinite(v)]
+    if log:
+        v = np.log(v[v > 0])
     if v.size < 2 or np.ptp(v) == 0:
         raise ValueError(f"need >= 2 distinct finite values for a threshold, got {v.size} values")
     hist, edges = np.histogram(v, bins=n_bins)
@@ -53,7 +58,8 @@ def otsu_threshold(values: np.ndarray, n_bins: int = 256) -> float:
     m1 = (s0[-1] - s0) / np.maximum(w1, 1)
     between = w0 * w1 * (m0 - m1) ** 2
     between[(w0 == 0) | (w1 == 0)] = -1
-    return float(edges[int(np.argmax(between)) + 1])
+    t = float(edges[int(np.argmax(between)) + 1])
+    return float(np.exp(t)) if log else t
 
 
 class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
