@@ -41,20 +41,21 @@ class ClockSync:
     tolerance_s : how far (autopilot s) a sample may disagree with the mapping and still be used;
         the allowance grows by ``tolerance_frac`` of the time since the last accepted sample.
     reset_after : consistent outlying samples (all in the past) that mean the autopilot rebooted.
-    refit_every : pairs between two fits (a fit costs ~0.2 ms; telemetry arrives at ~1 kHz).
+    bucket_s : local seconds per envelope bucket (its least-delayed pair is kept; a fit runs
+        once per bucket, so the cost does not grow with the message rate).
     """
 
     def __init__(
         self,
         *,
-        window_s: float = 20.0,
+        window_s: float = 10.0,
         n_bins: int = 8,
         min_span_s: float = 1.0,
         nominal_rate: float = 1.0,
         tolerance_s: float = 0.5,
         tolerance_frac: float = 0.2,
         reset_after: int = 8,
-        refit_every: int = 16,
+        bucket_s: float = 0.05,
     ):
         if not window_s > 0 or n_bins < 2 or not nominal_rate > 0 or reset_after < 2:
             raise ValueError(
@@ -68,19 +69,25 @@ class ClockSync:
         self.tolerance_s = float(tolerance_s)
         self.tolerance_frac = float(tolerance_frac)
         self.reset_after = int(reset_after)
-        self.refit_every = int(refit_every)
+        self.bucket_s = float(bucket_s)
         self.n_resets = 0
         self.n_rate_changes = 0
         self.n_rejected = 0
+        self._prior_slope = 1.0 / self.nominal_rate
         self._clear()
 
     def _clear(self) -> None:
+        # Completed buckets: the least-delayed pair of each ``bucket_s`` of local time. Within a
+        # bucket the slope hardly changes the ranking, so keeping only its minimum loses nothing
+        # the envelope fit needs, and bounds memory and fit cost at any message rate.
         self._pairs: deque[tuple[float, float]] = deque()
+        self._bucket: list | None = None  # [end_l, best_r, best_l]
         self._outliers: deque[tuple[float, float]] = deque()
-        self._slope = 1.0 / self.nominal_rate  # local s per autopilot s
+        self._slope = self._prior_slope  # local s per autopilot s
         self._offset: float | None = None
-        self._since_fit = 0
         self._last: tuple[float, float] | None = None
+        self._first_r: float | None = None
+        self._n = 0
         self._warm = True
 
     # -- state ------------------------------------------------------------------------------
@@ -104,8 +111,13 @@ class ClockSync:
         """Autopilot time of the newest accepted sample."""
         return self._last[0] if self._last else None
 
-    def reset(self) -> None:
-        """Forget everything (e.g. after a link loss, when the autopilot may have rebooted)."""
+    def reset(self, *, keep_rate: bool = True) -> None:
+        """Forget the mapping (e.g. after a link loss, when the autopilot may have rebooted).
+
+        ``keep_rate``: start again from the rate estimated so far (a rebooted SITL keeps its
+        speed-up) instead of ``nominal_rate``; it is re-estimated either way."""
+        if not keep_rate:
+            self._prior_slope = 1.0 / self.nominal_rate
         self._clear()
 
     # -- conversion -----------------------------------------------------------------------------
@@ -163,11 +175,9 @@ class ClockSync:
         return 2.0 * self.rate
 
     def _update_warm(self) -> None:
-        if self._warm and len(self._pairs) >= 2 * self.n_bins and (
-            self._last[0] - self._pairs[0][0]
-        ) >= self.min_span_s:
+        if self._warm and self._n >= 2 * self.n_bins and self._last[0] - self._first_r >= self.min_span_s:
             self._warm = False
-            self._fit()  # leave warm-up with an estimated rate, not the nominal one
+            self._fit()  # leave warm-up with an estimated rate, not the assumed one
 
     def _hold_outlier(self, r: float, l: float) -> str:
         self.n_rejected += 1
@@ -191,8 +201,9 @@ class ClockSync:
                 self.n_resets += 1
                 return "reset"
             if consistent and rs.min() > self._last[0]:
-                # Ahead and self-consistent: the rate changed (SITL speed-up changed). Re-learn it.
-                pairs = list(self._pairs)[-2 * self.n_bins :] + list(out)
+                # Ahead and self-consistent: the rate changed (SITL speed-up changed). Re-learn it
+                # from the new samples only (the old ones follow the old rate).
+                pairs = list(out)
                 self._clear()
                 for pr, pl in pairs:
                     self._accept(pr, pl)
@@ -202,41 +213,76 @@ class ClockSync:
         return "outlier"
 
     def _accept(self, r: float, l: float) -> None:
-        p = self._pairs
-        p.append((r, l))
         self._last = (r, l)
-        while p and l - p[0][1] > self.window_s:
-            p.popleft()
+        self._n += 1
+        if self._first_r is None:
+            self._first_r = r
         if self._offset is not None:
             # A new least-delayed sample lowers the envelope at once (no need to wait for a fit).
             resid = l - r * self._slope
             if resid < self._offset:
                 self._offset = resid
-        self._since_fit += 1
+        b = self._bucket
+        if b is None:
+            self._bucket = [l + self.bucket_s, r, l]
+        elif l < b[0]:
+            if l - r * self._slope < b[2] - b[1] * self._slope:
+                b[1], b[2] = r, l
+        else:
+            p = self._pairs
+            p.append((b[1], b[2]))
+            while p and l - p[0][1] > self.window_s:
+                p.popleft()
+            self._bucket = [l + self.bucket_s, r, l]
+            if not self._warm:
+                self._fit()
         if self._warm:
             self._update_warm()
-        elif self._since_fit >= self.refit_every:
-            self._fit()
+
+    def _rate_changed_midway(self, r: np.ndarray, l: np.ndarray, slope: float) -> bool:
+        """If the older and newer halves of the window follow different rates (a SITL speed-up
+        changed), drop the older half and fit again; True if it did."""
+        h = len(r) // 2
+        if len(r) < 16 or l[h] - l[0] < 2.0 or l[-1] - l[h] < 2.0:
+            return False  # halves too short for their slopes to be compared
+        s_old = np.polyfit(r[:h], l[:h], 1)[0]
+        s_new = np.polyfit(r[h:], l[h:], 1)[0]
+        if not (np.isfinite(s_old) and np.isfinite(s_new)) or abs(s_new / s_old - 1.0) < 0.02:
+            return False
+        keep = r[h]
+        while self._pairs and self._pairs[0][0] < keep:
+            self._pairs.popleft()
+        self.n_rate_changes += 1
+        self._fit()
+        return True
 
     def _fit(self) -> None:
-        self._since_fit = 0
-        arr = np.asarray(self._pairs, dtype=np.float64)
+        pts = list(self._pairs)
+        if self._bucket is not None:
+            pts.append((self._bucket[1], self._bucket[2]))
+        arr = np.asarray(pts, dtype=np.float64)
         r, l = arr[:, 0], arr[:, 1]
         span = r[-1] - r[0]
         slope = self._slope
-        if span >= self.min_span_s and len(r) >= 2 * self.n_bins:
+        if span >= self.min_span_s and len(r) >= 3:
+            nb = min(self.n_bins, len(r))
             for _ in range(2):  # the bin minima depend on the slope; one refinement suffices
                 resid = l - r * slope
-                bins = np.minimum(((r - r[0]) / span * self.n_bins).astype(int), self.n_bins - 1)
-                idx = [np.flatnonzero(bins == b) for b in range(self.n_bins)]
-                mins = np.array([i[np.argmin(resid[i])] for i in idx if len(i)])
+                bins = np.minimum(((r - r[0]) / span * nb).astype(int), nb - 1)
+                order = np.lexsort((resid, bins))  # per bin, smallest residual first
+                first = np.r_[True, np.diff(bins[order]) != 0]
+                mins = order[first]
                 if len(mins) < 3:
                     break
                 s, _ = np.polyfit(r[mins], l[mins], 1)
                 if not (np.isfinite(s) and 1e-3 < s < 1e3):
                     break
                 slope = float(s)
+            if self._rate_changed_midway(r, l, slope):
+                return
         else:
-            slope = 1.0 / self.nominal_rate
+            slope = self._prior_slope
         self._slope = slope
+        if span >= self.min_span_s:
+            self._prior_slope = slope
         self._offset = float(np.min(l - r * slope))

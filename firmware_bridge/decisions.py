@@ -326,6 +326,8 @@ class Bridge:
                 return self.precland
             if r.value != want:
                 bad.append(f"{name}={r.value:g} (needs {want:g})")
+                # ArduPilot hides the rest of the PLND_ group while PLND_ENABLED is 0: stop here.
+                break
         if bad:
             self.precland = PrecLandStatus(False, values, False, "precision landing off: " + ", ".join(bad))
         elif self._plnd_set_this_boot and prof.precland_params_need_reboot:

@@ -174,6 +174,7 @@ class MavLink:
         self.n_statustext = 0
         self.received: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
+        self.sent_commands: Counter[str] = Counter()  # COMMAND_LONG/INT by MAV_CMD name
         self.ignored: Counter[str] = Counter()  # by reason
         self.suppressed: Counter[str] = Counter()  # not sent because the link was lost
         self.position_target: tuple[float, object] | None = None  # (t_local, POSITION_TARGET_LOCAL_NED)
@@ -581,6 +582,7 @@ class MavLink:
                 if not self.send(msg):
                     return CommandResult(name, CommandStatus.LINK_LOST, attempts=attempts,
                                          message=f"{name}: link lost ({self.lost_reason})")
+                self.sent_commands[name] += 1
                 attempts += 1
                 deadline = self.now() + timeout_s
                 retry = False

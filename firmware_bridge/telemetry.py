@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -219,8 +219,11 @@ class Telemetry:
         self.state = replace(self.state, autopilot=autopilot, armed=armed, mode=mode, custom_mode=custom_mode)
 
     def note_reboot(self) -> None:
+        """The autopilot restarted: samples of its previous boot are gone from buffers and state."""
         self.clear()
-        self.state = replace(self.state, boot_count=self.state.boot_count + 1)
+        st = self.state
+        self.state = VehicleState(link_ok=st.link_ok, autopilot=st.autopilot, armed=st.armed, mode=st.mode,
+                                  custom_mode=st.custom_mode, boot_count=st.boot_count + 1)
 
     def _on_EXTENDED_SYS_STATE(self, m, t):
         name = LANDED_STATES.get(m.landed_state)
