@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from .autopilot_copter import CopterAutopilot, make_copter_params
@@ -87,12 +89,46 @@ def _load_world(name: str | None):
     from .render import raycast
 
     scenario = load_scenario(name)
+    return scenario, world_from_scenario(scenario), _rangefinder(scenario, raycast)
+
+
+def _rangefinder(scenario, raycast, max_range_m: float = 50.0):
+    """A one-ray caster for the downward rangefinder.
+
+    ``render.raycast`` resolves every obstacle of the scenario on each call (~8 ms with 40 of
+    them); a rangefinder ray only meets obstacles near its short footprint, so those are picked
+    first (bounding circles against the ray's horizontal segment) and only they are cast against.
+    """
+    from dataclasses import replace
+
+    obs = scenario.obstacles
+    bound = []
+    for ob in obs:
+        r = getattr(ob, "radius_m", None)
+        bound.append(r if r is not None else math.hypot(*ob.size_m) / 2)
+    empty = replace(scenario, obstacles=())
 
     def ray(origin, direction):
-        rng, _ = raycast(scenario, origin, direction)
+        o = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        g, _ = raycast(empty, o, d)
+        reach = min(float(g[0]), max_range_m)
+        a, b = o[:2], o[:2] + d[:2] * reach
+        ab = b - a
+        L2 = float(ab @ ab)
+        near = []
+        for i, ob in enumerate(obs):
+            c = np.array([ob.north_m, ob.east_m])
+            u = 0.0 if L2 < 1e-12 else min(1.0, max(0.0, float((c - a) @ ab) / L2))
+            if np.hypot(*(a + u * ab - c)) <= bound[i] + 0.01:
+                near.append(ob)
+        if not near:
+            return float(g[0])
+        rng, _ = raycast(replace(scenario, obstacles=tuple(near)), o, d)
         return float(rng[0])
 
-    return scenario, world_from_scenario(scenario), ray
+    return ray
 
 
 class Simulator:

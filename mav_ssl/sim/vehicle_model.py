@@ -132,7 +132,8 @@ class World:
         """Obstacles whose volume the vehicle's disc (radius, altitude span) touches."""
         out = set()
         for i, ob in enumerate(self.obstacles):
-            if bottom_alt <= ob["top"] + 1e-3 and top_alt >= ob["bottom"] and self.footprint_distance(ob, n, e) <= radius:
+            # Resting on (or touching down onto) the top is support, not contact: 1 cm inside counts.
+            if bottom_alt < ob["top"] - 0.01 and top_alt >= ob["bottom"] and self.footprint_distance(ob, n, e) <= radius:
                 out.add(i)
         return out
 
