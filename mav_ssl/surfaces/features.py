@@ -74,23 +74,53 @@ class GaborBank:
         return f(env * np.cos(kx * x)), f(env * np.sin(kx * x)), f(env * np.cos(ky * x)), f(env * np.sin(ky * x)), f(env)
 
     @staticmethod
-    def _magnitude(g: np.ndarray, kernels) -> np.ndarray:
-        """(H, W) float32 magnitude of one complex Gabor response of the float32 image ``g``."""
-        one = np.ones(1, np.float32)
-        border = cv2.BORDER_REFLECT101
-        cx, sx, cy, sy, env = kernels
-        # separable complex filter (cx + i sx)(x) · (cy + i sy)(y); sepFilter2D takes (kernelX, kernelY)
+    def _pass(cache: dict, src: np.ndarray, src_key, axis: str, k: np.ndarray):
+        """1-D correlation of ``src`` along ``axis`` ("x" or "y") with ``k``, cached by kernel.
+
+        Returns ``(array, key, sign)``: the result for ``k`` is ``sign * array`` (a kernel that is
+        the negative of one already applied to the same source reuses that pass).
+        """
+        key = (src_key, axis, k.tobytes())
+        if key in cache:
+            return cache[key], key, 1.0
+        nkey = (src_key, axis, (-k).tobytes())
+        if nkey in cache:
+            return cache[nkey], nkey, -1.0
+        ker = k.reshape(1, -1) if axis == "x" else k.reshape(-1, 1)
+        out = cv2.filter2D(src, -1, ker, borderType=cv2.BORDER_REFLECT101)
+        cache[key] = out
+        return out, key, 1.0
+
+    @classmethod
+    def _magnitude(cls, g: np.ndarray, kernels, cache: dict | None = None, root="g") -> np.ndarray:
+        """(H, W) float32 magnitude of one complex Gabor response of the float32 image ``g``.
+
+        The complex filter is separable, ``(cx + i sx)(x) · (cy + i sy)(y)``, and is applied as 1-D
+        passes shared through ``cache`` between the filters of one wavelength: an axis-aligned
+        filter costs 3 passes (the envelope pass is common to its real and imaginary parts), and
+        the ±45° pair 6 passes for both (their x passes are the same up to sign, their y passes
+        are the same), instead of 4 and 12 with one 2-D separable filter per part.
+        """
+        cache = {} if cache is None else cache
+        cx, sx, cy, sy, _ = kernels
+        P = cls._pass
         if np.abs(sy).max() < 1e-6:  # carrier along x only: the y kernel is the bare envelope
-            re = cv2.sepFilter2D(g, -1, cx, cy, borderType=border)
-            im = cv2.sepFilter2D(g, -1, sx, cy, borderType=border)
+            t, kt, _ = P(cache, g, root, "y", cy)
+            re, _, _ = P(cache, t, kt, "x", cx)
+            im, _, _ = P(cache, t, kt, "x", sx)
         elif np.abs(sx).max() < 1e-6:  # carrier along y only
-            re = cv2.sepFilter2D(g, -1, cx, cy, borderType=border)
-            im = cv2.sepFilter2D(g, -1, cx, sy, borderType=border)
-        else:
-            a = cv2.sepFilter2D(g, -1, cx, one, borderType=border)
-            b = cv2.sepFilter2D(g, -1, sx, one, borderType=border)
-            re = cv2.sepFilter2D(a, -1, one, cy, borderType=border) - cv2.sepFilter2D(b, -1, one, sy, borderType=border)
-            im = cv2.sepFilter2D(a, -1, one, sy, borderType=border) + cv2.sepFilter2D(b, -1, one, cy, borderType=border)
+            t, kt, _ = P(cache, g, root, "x", cx)
+            re, _, _ = P(cache, t, kt, "y", cy)
+            im, _, _ = P(cache, t, kt, "y", sy)
+        else:  # Re = A*cy - B*sy, Im = A*sy + B*cy with A = g*cx, B = g*sx along x
+            A, ka, sa = P(cache, g, root, "x", cx)
+            B, kb, sb = P(cache, g, root, "x", sx)
+            Acy, _, s1 = P(cache, A, ka, "y", cy)
+            Bsy, _, s2 = P(cache, B, kb, "y", sy)
+            Asy, _, s3 = P(cache, A, ka, "y", sy)
+            Bcy, _, s4 = P(cache, B, kb, "y", cy)
+            re = cv2.addWeighted(Acy, sa * s1, Bsy, -sb * s2, 0.0)
+            im = cv2.addWeighted(Asy, sa * s3, Bcy, sb * s4, 0.0)
         return cv2.magnitude(re, im)
 
     def magnitudes(self, gray: np.ndarray) -> np.ndarray:
@@ -98,6 +128,10 @@ class GaborBank:
 
         Filter order: wavelength-major, orientation-minor.
         """
+        return cv2.merge(self.magnitude_planes(gray))
+
+    def magnitude_planes(self, gray: np.ndarray) -> list:
+        """The magnitudes of :meth:`magnitudes` as a list of n_filters (H, W) float32 planes."""
         g = np.asarray(gray, dtype=np.float32)
         if g.ndim != 2:
             raise ValueError(f"gray must be HxW, got shape {g.shape}")
@@ -106,14 +140,14 @@ class GaborBank:
             raise ValueError(f"image must be at least 16x16 for the Gabor bank, got {W}x{H}")
         half = cv2.pyrDown(g) if any(h for h, _ in self._plan) else None
         planes = []
-        for use_half, kern in self._plan:
+        cache: dict = {}
+        for (use_half, kern), lam in zip(self._plan, np.repeat(self.wavelengths_px, len(self.orientations_deg))):
             if use_half:
-                planes.append(cv2.resize(self._magnitude(half, kern), (W, H), interpolation=cv2.INTER_LINEAR))
+                m = self._magnitude(half, kern, cache, ("h", float(lam)))
+                planes.append(cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR))
             else:
-                planes.append(self._magnitude(g, kern))
-        # one interleaving copy at the end: strided writes into out[..., k] cost more than the filters
-        out = cv2.merge(planes)
-        return out
+                planes.append(self._magnitude(g, kern, cache, ("g", float(lam))))
+        return planes
 
 
 def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.ndarray:
@@ -128,14 +162,13 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.n
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
     bank = bank or GaborBank()
-    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    mag = bank.magnitudes(gray)
-    H, W = img.shape[:2]
-    # cv2.log is vectorised; numpy's float32 log1p costs ~16 ms here
-    tex = cv2.log(cv2.add(cv2.multiply(mag.reshape(H, -1), 0.125), 1.0)).reshape(H, W, -1)
-    col = cv2.multiply(img.astype(np.float32), 1.0 / 255.0)
-    feats = np.concatenate([col, tex], axis=2)
-    return feats
+    # the ÷8 is applied to the image: the magnitudes are linear in it (one plane scaled, not 20)
+    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) * np.float32(0.125)
+    # per plane and one interleaving merge at the end: cv2.log is vectorised (numpy's float32
+    # log1p costs ~16 ms here) and strided writes into a (H, W, d) array cost more than the math
+    tex = [cv2.log(cv2.add(m, 1.0)) for m in bank.magnitude_planes(gray)]
+    col = cv2.split(cv2.multiply(img.astype(np.float32), 1.0 / 255.0))
+    return cv2.merge(list(col) + tex)
 
 
 def _sum_by_label(labels_flat: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:
@@ -186,13 +219,18 @@ def region_gaussians(features: np.ndarray, labels: np.ndarray, n: int, mask: np.
         m = np.asarray(mask).ravel().astype(bool)
         F, lab = F[m], lab[m]
     counts = np.bincount(lab, minlength=n).astype(np.int64)
-    sums = _sum_by_label(lab, F, n)
-    mean = sums / np.maximum(counts, 1)[:, None]
-    # second moments column by column: d sparse products of (N, d), no (N, d, d) array
-    cov = np.empty((n, d, d))
-    for k in range(d):
-        cov[:, k, :] = _sum_by_label(lab, F * F[:, k : k + 1], n)
-    cov /= np.maximum(counts, 1)[:, None, None]
-    cov -= mean[:, :, None] * mean[:, None, :]
+    # pixels grouped by region (one stable sort), then per region the centred scatter matrix by
+    # one BLAS product: a loop over the n regions (not pixels), and no (N, d, d) array
+    order = np.argsort(lab, kind="stable")
+    Fs = F[order]
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    mean = np.zeros((n, d))
+    cov = np.zeros((n, d, d))
+    for r in np.flatnonzero(counts):
+        X = Fs[bounds[r]:bounds[r + 1]]
+        mu = X.mean(0)
+        Xc = X - mu
+        mean[r] = mu
+        cov[r] = (Xc.T @ Xc) / counts[r]
     cov = 0.5 * (cov + cov.transpose(0, 2, 1))
     return counts, mean, cov

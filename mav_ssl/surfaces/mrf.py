@@ -111,50 +111,84 @@ def solve_graphcut(problem: MRFProblem) -> np.ndarray:
     dst = np.concatenate([nodes, np.full(n, t), ej, ei])
     cap = np.concatenate([cost_minus, cost_plus, pw, pw])
     nz = cap > 0
+    if not nz.any():
+        return -np.ones(n, np.int8)
     src, dst, cap = src[nz], dst[nz], cap[nz]
     N = n + 2
-    if cap.size == 0:
-        return -np.ones(n, np.int8)
-    C = sp.csr_array((cap, (src, dst)), shape=(N, N))
-    C.sum_duplicates()
-    R = _augment_to_float_maxflow(C, s, t)
-    order = breadth_first_order(R, s, directed=True, return_predecessors=False)
-    on_source = np.zeros(N, bool)
-    on_source[order] = True
+    # one CSR pattern holding every arc and its reverse (capacity 0 if absent), duplicates summed:
+    # scipy's max-flow then returns the flow on exactly this pattern, and all the stages below
+    # work on its data array
+    key = np.concatenate([src * N + dst, dst * N + src])
+    uniq, inv = np.unique(key, return_inverse=True)
+    caps = np.bincount(inv, weights=np.concatenate([cap, np.zeros_like(cap)]), minlength=uniq.size)
+    rows = uniq // N
+    indices = (uniq % N).astype(np.int32)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=N))]).astype(np.int32)
+    _, on_source = _augment_to_float_maxflow(caps, indices, indptr, N, s, t)
     return np.where(on_source[:n], 1, -1).astype(np.int8)
 
 
-def _augment_to_float_maxflow(C: sp.csr_array, s: int, t: int, max_stages: int = 12) -> sp.csr_array:
-    """Float residual graph of a maximum s-t flow, computed with int32 max-flows in stages.
+def _reachable(r: np.ndarray, indices: np.ndarray, indptr: np.ndarray, N: int, s: int) -> np.ndarray:
+    """(N,) bool, nodes reachable from ``s`` over the arcs with ``r > 0`` (r on the CSR pattern)."""
+    # copies: eliminate_zeros works in place on the arrays the matrix was built from
+    G = sp.csr_array(((r > 0).astype(np.int8), indices.copy(), indptr.copy()), shape=(N, N))
+    G.eliminate_zeros()
+    out = np.zeros(N, bool)
+    out[breadth_first_order(G, s, directed=True, return_predecessors=False)] = True
+    return out
 
+
+def _flow_on_pattern(F: sp.csr_array, indices: np.ndarray, indptr: np.ndarray, N: int) -> np.ndarray:
+    """(nnz,) the flow matrix's values on the given CSR pattern."""
+    if np.array_equal(F.indptr, indptr) and np.array_equal(F.indices, indices):
+        return np.asarray(F.data, dtype=np.float64)
+    rows = np.repeat(np.arange(N), np.diff(indptr))
+    key = rows.astype(np.int64) * N + indices
+    Fc = F.tocoo()
+    fkey = Fc.row.astype(np.int64) * N + Fc.col
+    out = np.zeros(key.size)
+    pos = np.searchsorted(key, fkey)
+    ok = (pos < key.size) & (key[np.minimum(pos, key.size - 1)] == fkey)
+    out[pos[ok]] = Fc.data[ok]
+    return out
+
+
+def _augment_to_float_maxflow(caps: np.ndarray, indices: np.ndarray, indptr: np.ndarray, N: int, s: int, t: int,
+                              max_stages: int = 12):
+    """Maximum s-t flow of float capacities by int32 max-flow stages; returns (residuals, source side).
+
+    ``caps`` (nnz,) float64 are the arc capacities on a CSR pattern that holds every arc's reverse.
     Each stage scales the current residual capacities into int32 (rounded down, so the integer
-    flow is feasible) and subtracts the resulting flow. The max flow still missing is below
-    ``nnz / scale`` (each arc of a minimum cut lost < 1/scale); residual capacities above that bound
-    can be capped at it without changing the remaining max flow, so every stage gains a factor
-    ~2^30 / nnz² in precision. Stops when the bound is below 1e-13 of the total capacity.
+    flow is feasible for the float capacities) and subtracts the resulting flow. The max flow still
+    missing after a stage is below ``b = nnz / scale`` (each arc of a minimum cut lost < 1/scale
+    to the rounding), and residual capacities above b can be capped at b for the next stage
+    without changing the remaining max flow (a cut through a capped arc is no smaller than b).
+    A minimum cut of the residual network has capacity <= b, so none of its arcs has residual
+    > b: S = the nodes reachable from s over arcs with residual > b excludes t, and the arcs
+    leaving S have residual <= b each. Their total is the excess of cut S over the minimum (and
+    another bound on the missing flow); when it is below 1e-13 of the total capacity, S is
+    returned as the source side of the minimum cut.
     """
-    R = C.astype(np.float64).tocsr()
-    # include every reverse arc in the pattern so that residuals have a place to grow
-    R = (R + sp.csr_array((np.zeros(R.nnz), (R.tocoo().col, R.tocoo().row)), shape=R.shape)).tocsr()
-    R.sum_duplicates()
-    total = float(C.sum())
-    bound = total
+    R = np.asarray(caps, dtype=np.float64).copy()
+    total = float(R.sum())
     stop = 1e-13 * max(total, 1e-300)
+    bound = total
+    row = np.repeat(np.arange(N), np.diff(indptr))
     for _ in range(max_stages):
-        caps = np.minimum(R.data, bound)
-        scale = _INT32_BUDGET / max(caps.sum(), 1e-300)
-        icap = np.floor(caps * scale)
-        Ci = sp.csr_array((icap.astype(np.int32), R.indices.copy(), R.indptr.copy()), shape=R.shape)
-        res = maximum_flow(Ci, s, t, method="dinic")
+        c = np.minimum(R, bound)
+        scale = _INT32_BUDGET / max(c.sum(), 1e-300)
+        icap = np.floor(c * scale).astype(np.int32)
+        res = maximum_flow(sp.csr_array((icap, indices, indptr), shape=(N, N)), s, t, method="dinic")
         if res.flow_value > 0:
-            R = (R - sp.csr_array(res.flow, dtype=np.float64) / scale).tocsr()
-            R.data = np.maximum(R.data, 0.0)
-        bound = R.nnz / scale
-        if bound <= stop:
-            break
-    R.data[R.data <= stop] = 0.0
-    R.eliminate_zeros()
-    return R
+            R -= _flow_on_pattern(res.flow, indices, indptr, N) / scale  # forward arcs lose it, reverse gain
+            np.maximum(R, 0.0, out=R)
+        bound = R.size / scale
+        S = _reachable(R - bound, indices, indptr, N, s)
+        excess = float(R[S[row] & ~S[indices]].sum())
+        bound = min(bound, excess)
+        if excess <= stop:
+            return R, S
+    raise RuntimeError(f"max-flow did not converge in {max_stages} stages (cut excess {excess:g} of {total:g})")  # pragma: no cover
 
 
 def greedy_colouring(n: int, edges: np.ndarray) -> np.ndarray:
@@ -201,12 +235,14 @@ def gibbs_anneal(
     A = problem.adjacency()
     colour = greedy_colouring(problem.n, problem.edges)
     classes = [np.flatnonzero(colour == c) for c in range(int(colour.max()) + 1)] if problem.n else []
+    # each colour's rows of the adjacency and field, sliced once (slicing a sparse matrix is slow)
+    classes = [(idx, A[idx], problem.field[idx]) for idx in classes]
     best = y.copy()
     best_e = energy(problem, y)
     temps = t_start * (t_end / t_start) ** (np.arange(n_sweeps) / max(n_sweeps - 1, 1))
     for T in temps:
-        for idx in classes:
-            f = problem.field[idx] + A[idx] @ y
+        for idx, A_idx, h_idx in classes:
+            f = h_idx + A_idx @ y
             p_plus = 0.5 * (1.0 + np.tanh(f / T))  # = 1 / (1 + exp(-2f/T)), overflow-free
             y[idx] = np.where(rng.random(idx.size) < p_plus, 1.0, -1.0)
         e = energy(problem, y)

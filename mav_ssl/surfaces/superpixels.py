@@ -111,7 +111,7 @@ def refine_boundaries(labels: np.ndarray, image: np.ndarray, n_iter: int = 1) ->
         raise ValueError(f"image {img.shape[:2]} and labels {lab.shape} differ in size")
     H, W = lab.shape
     C = img.shape[2]
-    flat_img = img.reshape(-1, C)
+    chans = [np.ascontiguousarray(img[..., ch]).ravel() for ch in range(C)]
     for _ in range(n_iter):
         n = int(lab.max()) + 1
         flat = lab.ravel()
@@ -126,9 +126,8 @@ def refine_boundaries(labels: np.ndarray, image: np.ndarray, n_iter: int = 1) ->
         idx = np.flatnonzero(bd)
         if idx.size == 0:
             break
-        cnt = np.bincount(flat, minlength=n).astype(np.float64)
-        means = np.stack([np.bincount(flat, weights=flat_img[:, c], minlength=n) for c in range(C)], 1)
-        means = (means / np.maximum(cnt, 1)[:, None]).astype(np.float32)
+        cnt = np.maximum(np.bincount(flat, minlength=n), 1).astype(np.float64)
+        means = [(np.bincount(flat, weights=ch, minlength=n) / cnt).astype(np.float32) for ch in chans]
         r, col = np.divmod(idx, W)
         nb = np.stack(
             [
@@ -140,13 +139,14 @@ def refine_boundaries(labels: np.ndarray, image: np.ndarray, n_iter: int = 1) ->
             ],
             1,
         )
-        c = flat[nb]
-        v = flat_img[idx]
+        c = flat.take(nb)
         d = np.zeros(c.shape, np.float32)
-        for ch in range(C):  # per channel: ~5x faster than one (K, 5, C) broadcast
-            diff = means[:, ch][c] - v[:, ch : ch + 1]
-            d += diff * diff
-        best = c[np.arange(len(idx)), np.argmin(d, axis=1)]
+        for m, ch in zip(means, chans):  # per channel: ~5x faster than one (K, 5, C) broadcast
+            diff = m.take(c)
+            diff -= ch.take(idx)[:, None]
+            diff *= diff
+            d += diff
+        best = np.take_along_axis(c, np.argmin(d, axis=1)[:, None], 1)[:, 0]
         flat = flat.copy()
         flat[idx] = best
         lab = flat.reshape(H, W)
@@ -211,14 +211,14 @@ def region_graph(labels: np.ndarray) -> RegionGraph:
         raise ValueError(f"labels must be 2-D, got shape {lab.shape}")
     H, W = lab.shape
     n = int(lab.max()) + 1 if lab.size else 0
-    idx = np.arange(H * W, dtype=np.int64).reshape(H, W)
-    # horizontal and vertical neighbour pairs that straddle a label change
-    pa = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
-    pb = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    # horizontal and vertical neighbour pairs that straddle a label change (only those are built)
+    h = np.flatnonzero(lab[:, 1:] != lab[:, :-1])
+    pa_h = h + h // max(W - 1, 1)  # (row, col) in the (H, W-1) grid → row * W + col
+    v = np.flatnonzero(lab[1:, :] != lab[:-1, :])  # (H-1, W) grid: same flat index as the image
+    pa = np.concatenate([pa_h, v]).astype(np.int64)
+    pb = np.concatenate([pa_h + 1, v + W]).astype(np.int64)
     flat = lab.ravel().astype(np.int64)
     la, lb = flat[pa], flat[pb]
-    diff = la != lb
-    pa, pb, la, lb = pa[diff], pb[diff], la[diff], lb[diff]
     swap = la > lb
     lo = np.where(swap, lb, la)
     hi = np.where(swap, la, lb)
@@ -227,7 +227,10 @@ def region_graph(labels: np.ndarray) -> RegionGraph:
     key = lo * max(n, 1) + hi
     order = np.argsort(key, kind="stable")
     key = key[order]
-    uniq, start, counts = np.unique(key, return_index=True, return_counts=True)
+    # runs of equal keys in the sorted order (no second sort by np.unique)
+    start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]])) if key.size else np.zeros(0, np.int64)
+    counts = np.diff(np.concatenate([start, [key.size]]))
+    uniq = key[start]
     edges = np.stack([uniq // max(n, 1), uniq % max(n, 1)], 1).astype(np.int32)
     ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     bpx = np.stack([px_lo[order], px_hi[order]], 1)
