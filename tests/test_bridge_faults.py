@@ -259,3 +259,36 @@ def test_acks_must_match_and_missing_acks_time_out_after_bounded_retries(sim_and
         assert r.status is CommandStatus.REJECTED and r.result_name == "MAV_RESULT_DENIED" and r.attempts == 1
         proxy.drop_up = set()
         assert b.set_mode("STABILIZE").accepted
+
+
+def test_status_values_decision_texts_and_the_tlog_reach_the_autopilot(sim_and_proxy, tmp_path):
+    from pymavlink import mavutil
+
+    from firmware_bridge.tlog import TlogWriter
+
+    sim, proxy = sim_and_proxy
+    tlog = TlogWriter(tmp_path / "telemetry.tlog")
+    with Bridge(f"tcp:127.0.0.1:{proxy.port}", packet_hook=tlog, status_hz=5.0) as b:
+        assert b.connect(timeout_s=10).ok
+        t0 = time.monotonic()
+        assert b.send_status(flow_roughness=0.42, appearance_roughness=0.31, entropy=0.9, n_corners=57.0) == 4
+        assert b.send_status(flow_roughness=0.5) == 0  # capped at status_hz per name
+        assert b.send_status(entropy=math.nan) == 0  # not a value: not sent
+        b.announce("relocating: rough surface below (flow 0.42 px, appearance 0.31 px)")
+        b.wait_until(lambda: False, 0.3)
+        with pytest.raises(ValueError):
+            b.send_status(much_too_long_name=1.0)
+    tlog.close()
+    got = [m for t, m in proxy.up_log if t >= t0]
+    nvf = {m.name: m.value for m in got if m.get_type() == "NAMED_VALUE_FLOAT"}
+    assert nvf == pytest.approx({"flow_rough": 0.42, "app_rough": 0.31, "entropy": 0.9, "n_corners": 57.0})
+    chunks = [m for m in got if m.get_type() == "STATUSTEXT"]
+    assert len(chunks) == 2 and chunks[0].id == chunks[1].id != 0 and [c.chunk_seq for c in chunks] == [0, 1]
+    assert "".join(c.text for c in chunks).startswith("SSL: relocating: rough surface")
+    # The log holds both directions, readable by pymavlink's own tlog reader.
+    log = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
+    types, comps = set(), set()
+    while (m := log.recv_match()) is not None:
+        types.add(m.get_type())
+        comps.add(m.get_srcComponent())
+    assert {"ATTITUDE", "NAMED_VALUE_FLOAT", "COMMAND_LONG", "COMMAND_ACK"} <= types and {1, 191} <= comps
