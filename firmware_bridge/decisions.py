@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .errors import CommandResult, CommandStatus, ParamResult
+from .errors import CommandResult, CommandStatus
 from .geo import offset_latlon
 from .link import MavLink
 from .profiles import ArduPilotProfile, PX4Profile
@@ -143,7 +143,8 @@ class Bridge:
         abort_mode: str | None = None,
         **link_kw,
     ):
-        if not landing_target_hz >= 1 or not status_hz > 0 or not reposition_if_farther_m >= 0 or not arrive_tolerance_m > 0:
+        if not (landing_target_hz >= 1 and status_hz > 0 and reposition_if_farther_m >= 0
+                and arrive_tolerance_m > 0):
             raise ValueError(
                 f"need landing_target_hz >= 1, status_hz > 0, reposition_if_farther_m >= 0, "
                 f"arrive_tolerance_m > 0; got {landing_target_hz}, {status_hz}, {reposition_if_farther_m}, "
@@ -404,7 +405,7 @@ class Bridge:
             st = self.state
             if st.alt_amsl_m is None or st.relative_alt_m is None:
                 return CommandResult("MAV_CMD_NAV_TAKEOFF", CommandStatus.NOT_SENT,
-                                     message="takeoff not sent: no GLOBAL_POSITION_INT yet (PX4 needs an AMSL altitude)")
+                                     message="takeoff not sent: no GLOBAL_POSITION_INT yet (PX4 takes AMSL)")
             amsl = st.alt_amsl_m - st.relative_alt_m + altitude_m
             return self.link.command(M.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan, amsl))
         return self.link.command(M.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, altitude_m))
@@ -471,7 +472,8 @@ class Bridge:
             if not fed and not any(self._arrivals.get("POSITION_TARGET_LOCAL_NED", [])):
                 # This autopilot never reports its target: one send is all we can do; say so.
                 return CommandResult("relocate", CommandStatus.ACCEPTED, attempts=attempt + 1, steps=tuple(steps),
-                                     message=f"relocate to {_fmt(target)} sent; unconfirmed (no POSITION_TARGET_LOCAL_NED)")
+                                     message=f"relocate to {_fmt(target)} sent; unconfirmed "
+                                             "(no POSITION_TARGET_LOCAL_NED)")
         return CommandResult("relocate", CommandStatus.TIMEOUT, attempts=self.link.retries + 1, steps=tuple(steps),
                              message=f"relocate: the autopilot's position target never became {_fmt(target)}")
 
@@ -488,7 +490,8 @@ class Bridge:
             M.MAV_CMD_DO_REPOSITION,
             (-1, M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, yaw, round(lat * 1e7), round(lon * 1e7), alt),
             as_int=True, frame=M.MAV_FRAME_GLOBAL)
-        return replace(r, name="relocate", message=r.message.replace("MAV_CMD_DO_REPOSITION", f"relocate to {_fmt(target)}"))
+        text = r.message.replace("MAV_CMD_DO_REPOSITION", f"relocate to {_fmt(target)}")
+        return replace(r, name="relocate", message=text)
 
     def relocate(self, north_m: float, east_m: float, down_m: float, *, yaw_rad: float | None = None) -> CommandResult:
         """Fly to the local NED point (m, EKF origin) and hold there. Returns once the autopilot
@@ -531,7 +534,8 @@ class Bridge:
         if st is None:
             return CommandResult("land_at", CommandStatus.NOT_SENT, message=f"land_at not sent: {why}")
         if not st.armed or st.landed_state == "ON_GROUND":
-            return CommandResult("land_at", CommandStatus.NOT_SENT, message="land_at not sent: the vehicle is not flying")
+            return CommandResult("land_at", CommandStatus.NOT_SENT,
+                                 message="land_at not sent: the vehicle is not flying")
         self.cancel_landing()
         usable = self._precland_usable()
         far = float(np.hypot(*(target[:2] - st.p_ned_m[:2]))) > self.reposition_if_farther_m

@@ -540,7 +540,8 @@ class MavLink:
         if self.autopilot is None:
             return CommandResult(name, CommandStatus.NOT_SENT, message=f"{name} not sent: no autopilot heard yet")
         if not self.link_ok:
-            return CommandResult(name, CommandStatus.LINK_LOST, message=f"{name} not sent: link lost ({self.lost_reason})")
+            return CommandResult(name, CommandStatus.LINK_LOST,
+                                 message=f"{name} not sent: link lost ({self.lost_reason})")
         return None
 
     def command_job(
@@ -562,7 +563,8 @@ class MavLink:
         if not_ready:
             return not_ready
         if command in self._acks:
-            return CommandResult(name, CommandStatus.NOT_SENT, message=f"{name} not sent: the same command is in flight")
+            return CommandResult(name, CommandStatus.NOT_SENT,
+                                 message=f"{name} not sent: the same command is in flight")
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         timeout_s = self.ack_timeout_s if timeout_s is None else timeout_s
         retries = self.retries if retries is None else retries
@@ -609,7 +611,7 @@ class MavLink:
                         return res
                     if not self.link_ok:
                         return CommandResult(name, CommandStatus.LINK_LOST, attempts=attempts,
-                                             message=f"{name}: link lost while waiting for the ACK ({self.lost_reason})")
+                                             message=f"{name}: link lost waiting for the ACK ({self.lost_reason})")
                     if self.now() >= deadline:
                         retry = True
                         continue

@@ -5,7 +5,6 @@ it logs every message the module sends, can black-hole the autopilot's side, dro
 commands, answer them itself, and inject bytes into what the module receives.
 """
 import math
-import os
 import select
 import socket
 import threading

@@ -41,7 +41,8 @@ def tel():
         r, p, y = euler(tr)
         w = rates(tr)
         feed(t, M.MAVLink_attitude_message(int(round(tr * 1000)), r, p, wrap(y), 0.0, 0.0, 0.0), tr)
-        feed(t, M.MAVLink_highres_imu_message(int(round(tr * 1e6)), 0, 0, -9.8, *w, 0, 0, 0, 1013, 0, 0, 20, 0x3F, 0), tr)
+        imu = M.MAVLink_highres_imu_message(int(round(tr * 1e6)), 0, 0, -9.8, *w, 0, 0, 0, 1013, 0, 0, 20, 0x3F, 0)
+        feed(t, imu, tr)
         if k % 5 == 0:
             pp, vv = pos(tr)
             feed(t, M.MAVLink_local_position_ned_message(int(round(tr * 1000)), *pp, *vv), tr)

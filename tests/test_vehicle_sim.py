@@ -100,7 +100,7 @@ class Gcs:
 
     def goto(self, n, e, d, frame=M.MAV_FRAME_LOCAL_NED):
         mask = 0b110111111000  # position only
-        self.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, n, e, d, 0, 0, 0, 0, 0, 0, 0, 0))
+        self.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, n, e, d, *[0.0] * 8))
 
     def run(self, seconds):
         end = time.monotonic() + seconds
@@ -153,7 +153,8 @@ def test_before_the_ekf_has_an_origin_copter_refuses_and_says_why():
         assert g.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(7, 1), timeout_s=0.5) is None  # not for it
         assert g.interval(9999, 10) == M.MAV_RESULT_FAILED
         g.send(M.MAVLink_set_mode_message(1, 1, GUIDED))  # the old SET_MODE message
-        assert g.wait_type("COMMAND_ACK", 2, lambda m: m.command == M.MAVLINK_MSG_ID_SET_MODE).result == M.MAV_RESULT_FAILED
+        ack = g.wait_type("COMMAND_ACK", 2, lambda m: m.command == M.MAVLINK_MSG_ID_SET_MODE)
+        assert ack.result == M.MAV_RESULT_FAILED
         assert g.interval(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20) == M.MAV_RESULT_ACCEPTED
         g.run(0.5)
         assert "LOCAL_POSITION_NED" not in g.last  # no position before the EKF origin
@@ -179,7 +180,6 @@ def test_message_intervals_are_honoured_in_simulated_time():
         assert np.median(np.diff(stamps)) == pytest.approx(40, abs=1)  # 25 Hz of autopilot time
         wall = (len(att) - 1) / (att[-1][0] - att[0][0])
         assert wall == pytest.approx(25 * speed, rel=0.15)  # the speed-up runs its clock 4x
-        assert g.interval(M.MAVLINK_MSG_ID_ATTITUDE, 0) == M.MAV_RESULT_ACCEPTED or True
         assert g.interval(M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
         g.run(0.2)
         n = sum(1 for _, m in g.log if m.get_type() == "ATTITUDE")

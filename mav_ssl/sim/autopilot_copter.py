@@ -314,7 +314,8 @@ class CopterAutopilot:
             self.g_pos = np.array([*self._stopping_point(2.5), m.p_ned[2]])
             self.speed_xy = self.params.raw("WPNAV_SPEED") * 0.01
         elif number in (5, 16):
-            self.hold_xy, self.hold_z = self._stopping_point(self.params.raw("LOIT_BRK_ACCEL") * 0.01), float(m.p_ned[2])
+            self.hold_xy = self._stopping_point(self.params.raw("LOIT_BRK_ACCEL") * 0.01)
+            self.hold_z = float(m.p_ned[2])
         elif number == 17:
             self.hold_xy, self.hold_z = self._stopping_point(5.0), float(m.p_ned[2])
         elif number == 9:
@@ -661,7 +662,8 @@ class CopterAutopilot:
                     return stop()
                 pos = pos + m.p_ned
         if not vel_ign:
-            if not all(math.isfinite(v) for v in (msg.vx, msg.vy, msg.vz)) or max(abs(msg.vx), abs(msg.vy), abs(msg.vz)) > 100:
+            vels = (msg.vx, msg.vy, msg.vz)
+            if not all(math.isfinite(v) for v in vels) or max(abs(v) for v in vels) > 100:
                 return stop()
             vx, vy = rot(msg.vx, msg.vy)
             vel = np.array([vx, vy, msg.vz])
@@ -723,13 +725,15 @@ class CopterAutopilot:
 
     # -- outgoing -----------------------------------------------------------------------------
     def heartbeat(self):
-        base = M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        base = (M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                | M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         if self.mode in _GUIDED_FLAG_MODES:
             base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, status, 3)
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode,
+                                           status, 3)
 
     def landed_state(self) -> int:
         if self.land_complete:

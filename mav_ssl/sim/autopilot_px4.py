@@ -105,11 +105,14 @@ class PX4Autopilot(CopterAutopilot):
     def heartbeat(self):
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.mode.startswith("AUTO") or self.mode == "POSCTL":
-            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | (M.MAV_MODE_FLAG_AUTO_ENABLED if self.mode.startswith("AUTO") else 0)
+            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
+            if self.mode.startswith("AUTO"):
+                base |= M.MAV_MODE_FLAG_AUTO_ENABLED
         if self.armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, self.custom_mode(), status, 3)
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, self.custom_mode(),
+                                           status, 3)
 
     def set_mode_px4(self, name: str) -> int:
         if name not in _SIMULATED:
@@ -199,9 +202,12 @@ class PX4Autopilot(CopterAutopilot):
         if not self.armed:
             return
         p = self.params
-        if self.land_complete and getattr(self, "_landed_at", None) is not None and self.t - self._landed_at >= p.raw("COM_DISARM_LAND"):
+        if not self.land_complete:
+            return
+        landed_at = getattr(self, "_landed_at", None)
+        if landed_at is not None and self.t - landed_at >= p.raw("COM_DISARM_LAND"):
             self.disarm("landed")
-        elif self.land_complete and getattr(self, "_landed_at", None) is None and self.t - self._armed_t >= p.raw("COM_DISARM_PRFLT"):
+        elif landed_at is None and self.t - self._armed_t >= p.raw("COM_DISARM_PRFLT"):
             self.disarm("preflight timeout")
 
     def arm(self, force: bool) -> int:

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from ..camera import CameraModel
 from ..sources import Frame
 from .render import Renderer

@@ -174,7 +174,8 @@ class Simulator:
         self.ap = self._ap_cls(
             self.model, self.params, send_all=self.broadcast, rangefinder=self.ray,
             ekf_delay_s=self.args.ekf_delay_s, home_lla=self.home,
-            on_event=lambda k, d: self.truth.event(k, d), rng=None if self.args.seed is None else self.args.seed + self.n_boots)
+            on_event=lambda k, d: self.truth.event(k, d),
+            rng=None if self.args.seed is None else self.args.seed + self.n_boots)
         for ch in self.channels:
             ch.reset()
             self._default_streams(ch)

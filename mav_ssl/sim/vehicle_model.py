@@ -133,7 +133,8 @@ class World:
         out = set()
         for i, ob in enumerate(self.obstacles):
             # Resting on (or touching down onto) the top is support, not contact: 1 cm inside counts.
-            if bottom_alt < ob["top"] - 0.01 and top_alt >= ob["bottom"] and self.footprint_distance(ob, n, e) <= radius:
+            if (bottom_alt < ob["top"] - 0.01 and top_alt >= ob["bottom"]
+                    and self.footprint_distance(ob, n, e) <= radius):
                 out.add(i)
         return out
 
