@@ -67,24 +67,29 @@ def standard_sequence(n_frames: int = 60, seed: int = 0):
 
 def bench_flow(camera, flight, grays) -> dict:
     """Median ms of track, derotate (gyro integration + homography) and fit; median corner count."""
-    from .flow.derotate import derotate, integrate_rates
-    from .flow.planar_fit import fit_planar_flow
-    from .flow.track import CornerTracker
+    from .flow import CornerTracker, GyroBuffer, derotate, fit_planar_flow, rotation_prior_homography
 
+    gyro = GyroBuffer()
+    for t_imu, w in zip(flight.imu_t_s, flight.gyro_rad_s):
+        gyro.add(float(t_imu), w)
     tracker = CornerTracker()
     track_ms, derot_ms, fit_ms, corners = [], [], [], []
     rng = np.random.default_rng(0)
     for i, gray in enumerate(grays):
         t = float(flight.t_s[i])
+        # as the loop does it: the gyro rotation (derotate stage) seeds LK (track stage)
         t0 = time.perf_counter()
-        tracks = tracker.update(gray, t)
+        rot = gyro.integrate(float(flight.t_s[i - 1]), t) if i else None
+        prior = rotation_prior_homography(rot, camera) if rot is not None else None
+        dt_gyro = _ms(t0)
+        t0 = time.perf_counter()
+        tracks = tracker.update(gray, t, prior_homography=prior)
         dt_track = _ms(t0)
         if not tracks.valid:
             continue
         t0 = time.perf_counter()
-        rot = integrate_rates(flight.imu_t_s, flight.gyro_rad_s, tracks.t0_s, tracks.t1_s)
         flow = derotate(tracks, rot, camera)
-        dt_derot = _ms(t0)
+        dt_derot = _ms(t0) + dt_gyro
         t0 = time.perf_counter()
         fit_planar_flow(flow.points0_px, flow.flow_px, camera, tracks.t1_s - tracks.t0_s, rng=rng)
         dt_fit = _ms(t0)

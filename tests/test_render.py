@@ -307,7 +307,8 @@ def test_raycast_rangefinder_closed_forms():
 @pytest.mark.parametrize("texture, k", [(GRASS, 8), (GRAVEL, 4), (BRICK, 8)])
 def test_mip_mapping_gives_the_area_average_not_aliasing(texture, k):
     """At k texture pixels per image pixel, a nadir view of the ground must look like the texture
-    averaged over each pixel's footprint (what a real sensor integrates), not like point samples."""
+    averaged over each pixel's footprint (what an ideal box-filter sensor integrates: lod_bias=-1),
+    not like point samples."""
     scale = 0.005
     h = k * scale * CAM.fx
     sc = world(ground_tex=texture, scale=scale)
@@ -315,7 +316,7 @@ def test_mip_mapping_gives_the_area_average_not_aliasing(texture, k):
     # texture (column = east/scale, row = -north/scale; image x = east, y = south at yaw 0)
     e_c = (CAM.cx * k + (k - 1) / 2.0) * scale
     n_c = -(CAM.cy * k + (k - 1) / 2.0) * scale
-    res = Renderer(sc, CAM).render(*nadir_pose(n_c, e_c, h), noise=False)
+    res = Renderer(sc, CAM, lod_bias=-1.0).render(*nadir_pose(n_c, e_c, h), noise=False)
     img = load_texture_image(texture).astype(np.float32)
     mirrored = np.block([[img, img[:, ::-1]], [img[::-1], img[::-1, ::-1]]])
     big = np.tile(mirrored, (3, 3))[: CAM.height_px * k, : CAM.width_px * k]
@@ -473,3 +474,25 @@ def test_render_flight_follows_the_flight():
     single = Renderer(sc, CAM, rng=3)
     for (t, res), p, R in zip(frames, f.p_ned, f.R_ned_body):
         np.testing.assert_array_equal(res.image, single.render_pose(p, R).image)
+
+
+def test_sub_pixel_motion_moves_the_image_rather_than_re_blurring_it():
+    """With the default mip rule, Lucas-Kanade tracks a known sub-pixel camera shift over rendered
+    grass to ~0.02 px (noise-free): the renderer does not add phase jitter of its own. (With the
+    sharper lod_bias=-1 the same check gives ~0.029 px: bilinear phase effects at a texel per pixel.)"""
+    from mav_ssl.flow.track import CornerTracker
+    from mav_ssl.sim.scenario import load_scenario
+
+    r = Renderer(load_scenario("flat_grass"), CAM)
+    errs = []
+    for h in (2.0, 3.0, 3.5, 4.0, 6.0):
+        a = r.render_pose(np.array([0.0, 0.0, -h]), np.eye(3), noise=False).gray
+        for d_px in (0.13, 0.37, 0.5, 0.71, 1.5, 2.3):
+            b = r.render_pose(np.array([0.0, d_px * h / CAM.fx, -h]), np.eye(3), noise=False).gray
+            tracker = CornerTracker()
+            tracker.update(a, 0.0)
+            tracks = tracker.update(b, 0.1)
+            assert tracks.valid
+            # moving east shifts the ground west in the image (image x = east)
+            errs.append(np.mean(np.abs(tracks.flow_px - [-d_px, 0.0])))
+    assert np.mean(errs) < 0.024

@@ -65,9 +65,8 @@ def _true_translational_ground_flow(camera, plane, R0, c0, c1) -> float:
 def run_flight(flight, renderer, camera: CameraModel, *, gyro_rad_s=None, model="linear", rng=None,
                keep_flow=False, derotation="exact") -> list[FrameScore]:
     """Render a flight, run track → derotate → fit on it, and score every frame pair."""
-    from ..flow.derotate import derotate, derotate_small_angle, integrate_rates
-    from ..flow.planar_fit import fit_planar_flow
-    from ..flow.track import CornerTracker
+    from ..flow import (CornerTracker, derotate, derotate_small_angle, fit_planar_flow, integrate_rates,
+                        rotation_prior_homography)
 
     rng = np.random.default_rng(rng)
     gyro = flight.gyro_rad_s if gyro_rad_s is None else gyro_rad_s
@@ -84,7 +83,10 @@ def run_flight(flight, renderer, camera: CameraModel, *, gyro_rad_s=None, model=
         tallest = max((scenario.obstacles[k].height_m for k in visible), default=0.0)
         height = float(-c[2] - plane.altitude_at(c[0], c[1]))
         truth_at[float(t)] = (i, R_ned_cam, c, float(np.mean(ids >= 0)), float(tallest), height)
-        tracks = tracker.update(r.gray, float(t))
+        # the gyro between the two capture times: LK's starting point, then the derotation
+        rot = integrate_rates(flight.imu_t_s, gyro, float(flight.t_s[i - 1]), float(t)) if i else None
+        prior = rotation_prior_homography(rot, camera) if rot is not None else None
+        tracks = tracker.update(r.gray, float(t), prior_homography=prior)
         if i == 0:
             continue
         i0, R0, c0, cover, tall, h0 = truth_at[float(tracks.t0_s)] if tracks.valid else truth_at[float(flight.t_s[i - 1])]
@@ -100,7 +102,8 @@ def run_flight(flight, renderer, camera: CameraModel, *, gyro_rad_s=None, model=
         if not tracks.valid:
             scores.append(FrameScore(False, tracks.reason, np.nan, np.nan, np.nan, (np.nan, np.nan), 0, None, **common))
             continue
-        rot = integrate_rates(flight.imu_t_s, gyro, tracks.t0_s, tracks.t1_s)
+        if tracks.t0_s != flight.t_s[i - 1]:
+            rot = integrate_rates(flight.imu_t_s, gyro, tracks.t0_s, tracks.t1_s)
         if derotation == "small_angle":
             flow = derotate_small_angle(tracks, rot, camera)
         else:

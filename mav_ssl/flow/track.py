@@ -189,9 +189,10 @@ class CornerTracker:
         for 150 corners on one core).
     max_level : LK pyramid levels above the base without a prior (3: displacements up to ~60 px).
     max_level_with_prior : levels when ``update`` gets a prior homography: the prior removes the
-        rotation, what is left (translational flow) needs fewer levels, and each level costs
-        (2: ~30 px; 0.3 ms less per frame). Without a prior, 2 levels are not enough under fast
-        rotation (wrong, forward-backward-consistent matches).
+        rotation, but what is left — translational flow — reaches ~17 px/frame at 2 m and 3 m/s,
+        beyond what 2 levels of a 9x9 window capture (eval flow: ε* ~3.5 px on clear ground
+        there with 2 levels), so the default keeps 3. Without a prior, even 3 levels are not
+        enough under fast rotation (wrong, forward-backward-consistent matches).
     fb_max_px : maximum forward-backward error of a kept track (px).
     min_corners : fewer detections than this at ``min_threshold`` → "textureless frame".
     min_tracks : fewer surviving tracks → "too few tracks" (arrays still returned).
@@ -213,7 +214,7 @@ class CornerTracker:
         adapt_gain: float = 0.25,
         win_size: tuple[int, int] = (9, 9),
         max_level: int = 3,
-        max_level_with_prior: int = 2,
+        max_level_with_prior: int = 3,
         fb_max_px: float = 0.5,
         min_corners: int = 10,
         min_tracks: int = 10,

@@ -243,8 +243,11 @@ class Renderer:
     Textures are loaded (and their pyramids built) once, here, and kept per file path.
     """
 
-    def __init__(self, scenario: Scenario, camera: CameraModel, rng=None):
+    def __init__(self, scenario: Scenario, camera: CameraModel, rng=None, lod_bias: float = 0.0):
+        if not np.isfinite(lod_bias) or not -2.0 <= lod_bias <= 2.0:
+            raise ValueError(f"lod_bias must be in [-2, 2], got {lod_bias}")
         self.scenario = scenario
+        self.lod_bias = float(lod_bias)
         self.camera = camera
         self._rng = np.random.default_rng(rng)
         rays = camera.pixel_grid_rays()  # (H, W, 3), z = 1
@@ -440,10 +443,14 @@ class Renderer:
         A pixel spans about ``1/(f·|d|)`` rad across its ray ``d = (x, y, 1)``; at range ``t·|d|`` and
         incidence cos ``|n·d|/|d|`` on the surface that is ``t·|d| / (f·|n·d|)`` metres along the
         stretched direction (the larger of the two footprint axes, as GPUs choose it).
-        The −1: a ``cv2.pyrDown`` level (5-tap Gaussian) is about as smooth as a box twice its
-        texel size, so one level finer than the footprint is what a sensor pixel integrating
-        its area sees (tests/test_render.py: correlation with the area average 0.99 with the
-        bias, 0.86-0.89 without; point sampling 0.65-0.9).
+        ``lod_bias`` shifts the level. 0 (default) is the standard rule: slightly softer than a
+        box-filter pixel, as a real lens and demosaicing make it, and steady under sub-pixel
+        motion — the image moves rather than re-blurs, which Lucas-Kanade relies on (the flat-
+        ground roughness floor is 0.044-0.054 px/frame at 2-10 m with 0, 0.05-0.08 with −1).
+        −1: a ``cv2.pyrDown`` level (5-tap Gaussian) is about as smooth as a box twice its texel
+        size, so one level finer is what an ideal box-filter sensor pixel sees (correlation with
+        the area average 0.99 with −1, 0.86-0.89 with 0; point sampling 0.65-0.9), at the price
+        of bilinear phase effects between frames at about one texel per pixel.
         """
         fp = depth * norm
         fp *= self._inv_f * inv_scale
@@ -452,7 +459,7 @@ class Renderer:
         # cv2.log is ~4x faster than np.log2 here; it wants a 2-D view.
         flat2d = fp.reshape(fp.shape[0], -1) if fp.ndim != 1 else fp.reshape(-1, 1)
         lod = cv2.log(flat2d).reshape(fp.shape) * np.float32(1.0 / np.log(2.0))
-        lod -= np.float32(1.0)
+        lod += np.float32(self.lod_bias)
         return lod
 
     def _shade(self, normal_dot_sun):
