@@ -112,6 +112,7 @@ class LandingStatus:
     result: CommandResult | None = None
     message: str = ""
     n_targets_sent: int = 0
+    n_targets_late: int = 0  # gaps longer than 0.1 s of autopilot time (below ArduPilot's 10 Hz)
 
 
 class Bridge:
@@ -168,6 +169,7 @@ class Bridge:
         self.precland = PrecLandStatus(None)
         self._target_ned: np.ndarray | None = None
         self._next_target_s = -math.inf
+        self._last_target_s: float | None = None
         self._landing_job = None
         self._streams_job = None
         self._stream_results: dict[str, tuple[str, CommandResult | None]] = {}
@@ -545,6 +547,7 @@ class Bridge:
         self.announce(f"land at N{target[0]:.1f} E{target[1]:.1f}" + (" (reposition)" if repo else ""))
         self._target_ned = target
         self._next_target_s = -math.inf
+        self._last_target_s = None
         self._first_result = None
         self.landing = LandingStatus("repositioning" if repo else "descending", target, None if usable else False)
         self._landing_job = self.link.start(self._landing_sequence(target, repo), "land_at")
@@ -659,7 +662,14 @@ class Bridge:
         period = self._remote_s_to_local(1.0 / self.landing_target_hz)
         msg = self.landing_target_message(self._target_ned)
         if msg is not None and self.link.send(msg):
-            self.landing = replace(self.landing, n_targets_sent=self.landing.n_targets_sent + 1)
+            late = self.landing.n_targets_late
+            if self._last_target_s is not None and now - self._last_target_s > self._remote_s_to_local(0.1):
+                late += 1
+                if late == 1:
+                    log.warning("LANDING_TARGET gap of %.0f ms of autopilot time (> 100 ms): call "
+                                "Bridge.poll() more often", (now - self._last_target_s) * self.link.clock.rate * 1e3)
+            self._last_target_s = now
+            self.landing = replace(self.landing, n_targets_sent=self.landing.n_targets_sent + 1, n_targets_late=late)
         self._next_target_s = max(self._next_target_s + period, now)
         if self._next_target_s > now + period:
             self._next_target_s = now + period

@@ -68,6 +68,8 @@ def test_mission_with_plnd_setup_reboot_relocation_and_precision_landing(tmp_pat
         assert "PrecLand: Init Complete" in texts and not any("Frame not supported" in t for t in texts)
         assert b.landing.precision is True
         assert b.landing.n_targets_sent / (t1 - t0) >= 10.0  # LANDING_TARGET >= 10 Hz of autopilot time
+        # Gaps over 100 ms of autopilot time (12.5 ms here) are rare even on a busy test machine.
+        assert b.landing.n_targets_late < 0.1 * b.landing.n_targets_sent
 
     td = _touchdowns(sim)
     assert len(td) == 1 and td[0]["surface"] == "ground"

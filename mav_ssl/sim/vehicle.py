@@ -138,17 +138,30 @@ class Simulator:
         self.args = args
         if not args.speedup > 0:
             raise ValueError(f"--speedup must be > 0, got {args.speedup}")
+        if not args.rate_hz >= 20:
+            raise ValueError(f"--rate-hz must be >= 20 (the attitude loop), got {args.rate_hz}")
         self.dt = 1.0 / args.rate_hz
         self.scenario, world, self.ray = _load_world(args.scenario)
         self.truth = TruthLog(args.truth_file)
-        start = [float(x) for x in args.start.split(",")] if args.start else [0.0, 0.0]
+        try:
+            start = [float(x) for x in args.start.split(",")] if args.start else [0.0, 0.0]
+            self.home = tuple(float(x) for x in args.home.split(","))
+        except ValueError:
+            raise ValueError(f"--start {args.start!r} / --home {args.home!r}: expected numbers, comma-separated") \
+                from None
+        if len(start) not in (2, 3) or len(self.home) != 3:
+            raise ValueError(
+                f"--start needs N,E[,YAW_DEG] and --home LAT,LON,ALT; got {args.start!r}, {args.home!r}")
         yaw = math.radians(start[2]) if len(start) > 2 else 0.0
         self.model = MulticopterModel(VehicleConfig(), world, p0_ned=(start[0], start[1], None), yaw0_rad=yaw,
                                       gust_std_m_s=args.gust_std, rng=args.seed)
         overrides = dict(_parse_params(args.param))
         overrides.setdefault("SIM_SPEEDUP", args.speedup)
         if args.wind:
-            spd, frm = (float(x) for x in args.wind.split(","))
+            try:
+                spd, frm = (float(x) for x in args.wind.split(","))
+            except ValueError:
+                raise ValueError(f"--wind {args.wind!r}: expected SPEED_M_S,FROM_DEG") from None
             overrides["SIM_WIND_SPD"], overrides["SIM_WIND_DIR"] = spd, frm
         if args.firmware == "px4":
             from .autopilot_px4 import PX4Autopilot, make_px4_params
@@ -156,7 +169,6 @@ class Simulator:
             self._ap_cls, self.params = PX4Autopilot, make_px4_params(overrides)
         else:
             self._ap_cls, self.params = CopterAutopilot, make_copter_params(overrides)
-        self.home = tuple(float(x) for x in args.home.split(","))
         self.endpoints = [ServerEndpoint(s) for s in args.listen]
         sys_id = int(self.params.raw("SYSID_THISMAV")) if "SYSID_THISMAV" in self.params else 1
         self.channels = [Channel(ep, sys_id, 1) for ep in self.endpoints]
