@@ -100,6 +100,18 @@ def _add_bench(sub) -> None:
     p.set_defaults(func=bench.run)
 
 
+def _add_sim(sub) -> None:
+    from .sim import vehicle
+
+    p = sub.add_parser(
+        "sim",
+        help="the built-in MAVLink vehicle simulator (behaves as ArduPilot Copter on the wire)",
+        description=vehicle.__doc__.strip().splitlines()[0] if vehicle.__doc__ else None,
+    )
+    vehicle.add_arguments(p)
+    p.set_defaults(func=vehicle.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mav-ssl",
@@ -110,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_eval(sub)
     _add_bench(sub)
+    _add_sim(sub)
     return parser
 
 
