@@ -50,10 +50,14 @@ def _human_lines(obj, prefix=""):
                 yield from _human_lines(v, prefix + "  ")
             else:
                 yield f"{prefix}{k}: {_fmt(v)}"
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            yield f"{prefix}- [{i}]"
-            yield from _human_lines(v, prefix + "    ")
+    elif isinstance(obj, list) and all(isinstance(v, dict) for v in obj):
+        # rows of one table (e.g. figures per condition): one line each under a header
+        cols = list(dict.fromkeys(k for row in obj for k in row))
+        cells = [[_fmt(row.get(c)) for c in cols] for row in obj]
+        widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(cols)]
+        yield prefix + "  ".join(c.rjust(w) for c, w in zip(cols, widths))
+        for r in cells:
+            yield prefix + "  ".join(x.rjust(w) for x, w in zip(r, widths))
 
 
 def _fmt(v):
