@@ -188,6 +188,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flights-per-condition", type=int, default=3,
                         help="obstacle-field flights per height x speed bin (default 3), plus one over flat ground")
     parser.add_argument("--quick", action="store_true", help="a small subset (for smoke tests): fewer bins and frames")
+    parser.add_argument("--plot", metavar="PNG",
+                        help="also draw roughness against obstacle cover for the measurable frames to PNG")
     parser.add_argument("--frames-csv", metavar="PATH",
                         help="also write one row per obstacle-flight frame pair (pipeline output and truth) to PATH")
 
@@ -225,7 +227,7 @@ def run(args) -> dict:
 
     if getattr(args, "frames_csv", None):
         _write_frames_csv(args.frames_csv, by_cond)
-    pooled_lab, pooled_eps, pooled_rel = [], [], []
+    pooled_lab, pooled_eps, pooled_rel, pooled_cover = [], [], [], []
     n_invalid = 0
     cond_out = []
     for (h, v), scores in by_cond.items():
@@ -243,6 +245,7 @@ def run(args) -> dict:
                 pooled_lab.append(s.obstacle_cover > COVER_MIN)
                 pooled_eps.append(s.roughness_px)
                 pooled_rel.append(s.roughness_rel)
+                pooled_cover.append((s.obstacle_cover, s.roughness_px))
         cond_out.append({
             "height_m": h, "speed_m_s": v, "auc": _auc(lab, eps), "frames": len(scores), "valid": len(ok),
             "positives": int(np.sum(lab)), "measurable": int(np.sum(meas)),
@@ -250,6 +253,17 @@ def run(args) -> dict:
             "roughness_px_median_clear": float(np.median([e for e, l in zip(eps, lab) if not l])) if not all(lab) else None,
             "roughness_px_median_obstacle": float(np.median([e for e, l in zip(eps, lab) if l])) if any(lab) else None,
         })
+
+    if getattr(args, "plot", None):
+        from .plot import scatter_png
+
+        cover = np.array([c for c, _ in pooled_cover])
+        eps = np.array([e for _, e in pooled_cover])
+        scatter_png(args.plot, [("clear (cover <= 5 %)", cover[cover <= COVER_MIN], eps[cover <= COVER_MIN]),
+                                ("obstacle (cover > 5 %)", cover[cover > COVER_MIN], eps[cover > COVER_MIN])],
+                    xlabel="obstacle cover of the view (truth)", ylabel="roughness eps* (px/frame)",
+                    title=f"eval flow: measurable frames, ROC AUC {_auc(pooled_lab, pooled_eps):.3f}", log_y=True)
+        info(f"plot written to {args.plot}")
 
     # --- divergence on descents ------------------------------------------------------------------
     div_err = []
