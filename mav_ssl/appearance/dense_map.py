@@ -85,9 +85,10 @@ def roughness_map(dictionary: TextonDictionary, regressor, image: np.ndarray, wi
     dictionary : fitted TextonDictionary
     regressor : fitted linear learner with ``texton_weights()`` (LinearRoughnessRegressor)
     image : (H, W) uint8 gray or (H, W, 3) uint8 BGR
-    window_px : int, default 50 (the paper's window)
+    window_px : int, default 50 (the paper's window), full-resolution pixels
     stride_px : int, default 2
-        Grid step of the labelled patches, which is also the map's step.
+        Grid step of the labelled patches in pixels of the dictionary's pyramid level; the map's
+        step is ``stride_px * dictionary.scale`` full-resolution pixels.
 
     Returns
     -------
@@ -98,22 +99,25 @@ def roughness_map(dictionary: TextonDictionary, regressor, image: np.ndarray, wi
                          f"{type(regressor).__name__} (use sliding_window_map for it)")
     w = np.asarray(regressor.texton_weights(), dtype=np.float64)
     grid = dictionary.label_image(image, stride_px)
-    k = _block(window_px, dictionary.patch_px, stride_px)
+    k = _block(window_px // grid.scale, dictionary.patch_px, stride_px)
     Wk = w[grid.labels]
     sums = cv2.boxFilter(Wk, cv2.CV_64F, (k, k), anchor=(k // 2, k // 2), normalize=False,
                          borderType=cv2.BORDER_CONSTANT)
     Hg, Wg = grid.labels.shape
     values = sums / np.outer(_counts_1d(Hg, k), _counts_1d(Wg, k))
     cy, cx = grid.patch_centres_px()
-    shift = stride_px * ((k - 1) / 2.0 - k // 2)  # window centre relative to its anchor patch
-    return RoughnessMap(values, cy + shift, cx + shift, int(window_px), int(stride_px), grid.image_hw)
+    # window centre relative to its anchor patch, full-resolution pixels
+    shift = grid.scale * stride_px * ((k - 1) / 2.0 - k // 2)
+    H, W = image.shape[:2]
+    return RoughnessMap(values, cy + shift, cx + shift, int(window_px), int(stride_px * grid.scale), (H, W))
 
 
-def window_cells(image_hw, patch_px: int, stride_px: int, window_px: int, cell_yx) -> tuple[np.ndarray, np.ndarray]:
-    """Top-left pixels ``(ys, xs)`` of the grid patches inside the window of grid cell ``cell_yx``
-    (the patch set the fast map averages over)."""
-    Hg, Wg = _p.grid_shape(image_hw, patch_px, stride_px)
-    y0, x0 = _p.grid_origin(image_hw, patch_px, stride_px)
+def window_cells(level_hw, patch_px: int, stride_px: int, window_px: int, cell_yx) -> tuple[np.ndarray, np.ndarray]:
+    """Top-left pixels ``(ys, xs)`` (of the pyramid level, size ``level_hw``) of the grid patches
+    inside the window of grid cell ``cell_yx`` — the patch set the fast map averages over.
+    ``window_px`` in pixels of the level."""
+    Hg, Wg = _p.grid_shape(level_hw, patch_px, stride_px)
+    y0, x0 = _p.grid_origin(level_hw, patch_px, stride_px)
     k = _block(window_px, patch_px, stride_px)
     i, j = int(cell_yx[0]), int(cell_yx[1])
     rows = np.arange(max(i - k // 2, 0), min(i - k // 2 + k, Hg))
@@ -127,12 +131,12 @@ def window_regression(dictionary: TextonDictionary, regressor, image: np.ndarray
     """ε̂ of the windows of the given grid cells computed the direct way: extract each window's
     grid patches, texton histogram, ``regressor.predict`` — the reference for :func:`roughness_map`.
 
-    ``cells`` : (n, 2) grid indices (row, col).  Returns (n,) float64.
+    ``cells`` : (n, 2) grid indices (row, col); ``window_px`` full-resolution pixels.  Returns (n,).
     """
-    luma, chroma = _p.to_channels(image, dictionary.color)
+    luma, chroma = dictionary._channels(image)
     out = []
     for cell in np.asarray(cells).reshape(-1, 2):
-        ys, xs = window_cells(luma.shape, dictionary.patch_px, stride_px, window_px, cell)
+        ys, xs = window_cells(luma.shape, dictionary.patch_px, stride_px, window_px // dictionary.scale, cell)
         ps = _p.extract_patches(luma, chroma, ys, xs, dictionary.patch_px, dictionary.contrast_eps,
                                 dictionary.chroma_scale)
         q = texton_histogram(dictionary.label_patches(ps), int(dictionary.n_textons))
@@ -150,16 +154,18 @@ def sliding_window_map(dictionary: TextonDictionary, regressor, image: np.ndarra
     learner (linear or kNN).
     """
     rng = np.random.default_rng(rng)
-    luma, chroma = _p.to_channels(image, dictionary.color)
+    luma, chroma = dictionary._channels(image)
+    sc = dictionary.scale
+    win, step = int(window_px) // sc, max(int(step_px) // sc, 1)   # in pixels of the pyramid level
     H, W = luma.shape
     p = dictionary.patch_px
-    if H < window_px or W < window_px:
-        raise ValueError(f"image {W}x{H} px is smaller than the {window_px} px window")
-    wy = np.arange(0, H - window_px + 1, step_px)
-    wx = np.arange(0, W - window_px + 1, step_px)
+    if H < win or W < win or win < p:
+        raise ValueError(f"image {W}x{H} px (pyramid level) does not hold the {win} px window of {p} px patches")
+    wy = np.arange(0, H - win + 1, step)
+    wx = np.arange(0, W - win + 1, step)
     WY, WX = np.meshgrid(wy, wx, indexing="ij")
     n_win = WY.size
-    span = window_px - p + 1
+    span = win - p + 1
     ys = WY.reshape(-1, 1) + rng.integers(0, span, size=(n_win, n_patches))
     xs = WX.reshape(-1, 1) + rng.integers(0, span, size=(n_win, n_patches))
     ps = _p.extract_patches(luma, chroma, ys.ravel(), xs.ravel(), p, dictionary.contrast_eps,
@@ -169,5 +175,5 @@ def sliding_window_map(dictionary: TextonDictionary, regressor, image: np.ndarra
     counts = np.bincount((labels + K * np.arange(n_win)[:, None]).ravel(), minlength=n_win * K)
     Q = counts.reshape(n_win, K) / float(n_patches)
     values = np.asarray(regressor.predict(Q), dtype=np.float64).reshape(WY.shape)
-    c = (window_px - 1) / 2.0
-    return RoughnessMap(values, wy + c, wx + c, int(window_px), int(step_px), (H, W))
+    c = (win - 1) / 2.0
+    return RoughnessMap(values, sc * (wy + c), sc * (wx + c), int(window_px), int(step * sc), image.shape[:2])

@@ -2,34 +2,43 @@
 
 :class:`AppearanceSSL` runs once per frame.  What is learned when:
 
-1. **Dictionary phase.**  Every frame's random patches (``n_patches`` from the central window)
-   update the texton dictionary until it converges and freezes.  Frames whose flow is trustworthy
-   are already stored (their raw patches and their ε*), not yet learned from.
+1. **Dictionary phase.**  Every frame's random patches update the texton dictionary until it
+   converges and freezes.  Frames whose flow is trustworthy are already stored (their raw patches
+   and ε*), not yet learned from.
 2. **Regression phase.**  When the dictionary freezes — or whenever its ``version_`` differs from
    the one the learners were fitted with (e.g. after ``unfreeze`` in a new environment) — the stored
    histograms are *recomputed from the stored raw patches* with the current dictionary and the
-   learner and the Naive Bayes are refitted on them.  That is how a changed dictionary is handled:
-   no training pair made with an old dictionary survives.  From then on each trustworthy frame
-   is learned online (``partial_fit``), and the buffer keeps the latest ``buffer_frames`` of them.
-   With ``concurrent=True`` the regression starts before the dictionary has frozen (paper
-   footnote 1): the learners are refitted from the buffer every ``refit_every`` trustworthy frames
-   while the dictionary keeps changing, and ``AppearanceEstimate.stale`` says when the dictionary
-   moved since.
+   learner, the thresholds and the Naive Bayes are refitted on them.  That is how a changed
+   dictionary is handled: no training pair made with an old dictionary survives.  From then on each
+   trustworthy frame is learned online (``partial_fit``); the buffer keeps the latest
+   ``buffer_frames``.  With ``concurrent=True`` the regression starts before the dictionary has
+   frozen (paper footnote 1): everything is refitted from the buffer every ``refit_every``
+   trustworthy frames while the dictionary keeps changing (``AppearanceEstimate.stale`` says when
+   it moved since).
 
-A frame is *trustworthy* (trains) when its ``FlowFit`` is valid, it moved enough for ε* to mean
-something (``mean_flow_px >= min_flow_px``) and has at least ``min_inliers`` inliers; the learner never
-sees anything else.  Every frame — hover included — gets an estimate once learning has produced one.
+A frame is *trustworthy* (it trains) when its ``FlowFit`` is valid, it moved enough for ε* to mean
+something (``mean_flow_px >= min_flow_px``) and has at least ``min_inliers`` inliers; the learners
+never see anything else.  Training patches come from the whole image (``train_window_px=None``),
+the field of view ε* is measured over; estimates use the dictionary's window (the central
+160 × 120 by default, where the vehicle would land) or any window asked for.
 
-The Naive Bayes classes are "obstacle" = ε > ε_th and "no obstacle"; ε_th is ``threshold`` (a
-number, target units) or, with ``"otsu"``, Otsu's split of the logarithm of the stored ε* values
-(flat-ground noise floor vs obstacles, decades apart), re-estimated on every refit (no ground truth).  ``nb_labels="flow"`` labels training frames by their ε*;
-``"prediction"`` by the learner's ε̂ (the paper's choice: the classifier then models where the
-regression is sure).  High entropy H (bits) means "appearance unsure here": the caller should rely
-on flow; the learner keeps learning from every trustworthy frame, so it adapts (§IV of the paper).
+Uncertainty (§IV of the paper).  Two classes split at ε̂_th: "obstacle" (ε̂ > ε̂_th) and "no
+obstacle".  ``threshold="otsu"``: ε̂_th is Otsu's split of the learner's ε̂ over the stored
+training frames (the paper thresholds ε̂; Otsu puts the split in the valley between the two
+populations), re-estimated on every refit; or a number.  ``nb_labels="prediction"`` labels the
+training frames by ε̂ as the paper does, ``"flow"`` by their ε*.  The Naive Bayes posterior is
+discounted by the fraction of the window's patches that match a texton
+(:func:`~mav_ssl.appearance.uncertainty.discounted_posterior`): the entropy H (bits) of that posterior
+is high where appearance is unsure — ambiguous *or* unfamiliar — and the caller should then rely on
+flow; the learners keep learning from every trustworthy frame, so they adapt.
+
+The dense map (:meth:`AppearanceSSL.roughness_map`) is thresholded at the same ε̂_th
+(:meth:`AppearanceSSL.obstacle_mask`): a 50 × 50 window is "obstacle" when its ε̂ would make a
+whole view one.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +48,18 @@ from .dense_map import RoughnessMap, roughness_map
 from .patches import PatchSet
 from .regression import KNNRoughnessRegressor, LinearRoughnessRegressor
 from .textons import TextonDictionary, texton_histogram
-from .uncertainty import TextonNaiveBayes, otsu_threshold
+from .uncertainty import TextonNaiveBayes, discounted_posterior, entropy_bits, otsu_threshold
 
-__all__ = ["AppearanceSSL", "AppearanceEstimate", "TrainingGate", "training_gate"]
+__all__ = ["AppearanceSSL", "AppearanceEstimate", "TrainingGate", "training_gate", "default_dictionary"]
 
 TARGETS = ("roughness_px", "roughness_rel")
+
+
+def default_dictionary(rng=None) -> TextonDictionary:
+    """The texton dictionary AppearanceSSL uses unless given one: colour (YUV) textons with a
+    strong chroma weight, 6 × 6 px patches of the half-resolution image.  Chosen on
+    ``mav-ssl eval appearance`` (docs/appearance.md has the comparison)."""
+    return TextonDictionary(color="yuv", chroma_scale=4.0, pyramid_level=1, rng=rng)
 
 
 @dataclass(frozen=True)
@@ -75,16 +91,19 @@ def training_gate(flow_fit, target: str = "roughness_px", min_flow_px: float = 1
 
 @dataclass(frozen=True, eq=False)
 class AppearanceEstimate:
-    """What appearance says about one frame.
+    """What appearance says about one frame (one window of it).
 
     Attributes
     ----------
     roughness : ε̂ (the learner's target unit; px/frame for "roughness_px"), NaN until learned.
-    p_obstacle : Naive Bayes posterior of ε > ε_th, NaN until both classes were seen.
-    entropy_bits : Shannon entropy of that posterior (0 sure .. 1 unsure), NaN likewise.
-    histogram : (K,) texton distribution of the frame's window (empty before the dictionary exists).
+    p_obstacle : posterior of ε̂ > ε̂_th (Naive Bayes, discounted for unfamiliar patches); NaN until
+        both classes were seen.
+    entropy_bits : Shannon entropy of that posterior (0 sure .. 1 unsure); NaN likewise.
+    entropy_nb_bits : entropy of the plain Naive Bayes posterior (no discount), for diagnosis.
+    histogram : (K,) texton distribution of the window (empty before the dictionary exists).
+    familiar_fraction : fraction of the window's patches within ``novelty_d2_`` of a texton.
     trained : this frame taught the learners; train_reason says why not otherwise.
-    phase : "dictionary" (textons still learning, learners not yet fitted) or "regression".
+    phase : "dictionary" (learners not fitted yet) or "regression".
     stale : the dictionary changed since the learners were last fitted (concurrent mode only).
     dictionary_version : the dictionary's ``version_`` used for ``histogram``.
     n_train : trustworthy frames stored.
@@ -94,7 +113,9 @@ class AppearanceEstimate:
     roughness: float
     p_obstacle: float
     entropy_bits: float
+    entropy_nb_bits: float
     histogram: np.ndarray
+    familiar_fraction: float
     trained: bool
     train_reason: str
     phase: str
@@ -105,20 +126,27 @@ class AppearanceEstimate:
     reason: str = ""
 
 
+def _histogram_and_familiarity(D: TextonDictionary, patches: PatchSet) -> tuple[np.ndarray, float]:
+    labels, d2 = D.label_patches(patches, return_d2=True)
+    return texton_histogram(labels, int(D.n_textons)), float(np.mean(d2 <= D.novelty_d2_))
+
+
 class _Buffer:
     """FIFO of trustworthy frames: raw patches (to recompute histograms), histogram, ε*."""
 
     def __init__(self, capacity: int):
+        if int(capacity) < 1:
+            raise ValueError(f"buffer_frames={capacity} should be >= 1.")
         self.capacity = int(capacity)
         self.luma: list[np.ndarray] = []     # (d, n) uint8 — exact: grey levels are integers
         self.extra: list[np.ndarray] = []    # (2 or 4, n) float32: mean, contrast (, chroma) rows
-        self.hist: list[np.ndarray] = []
+        self.hist: list[np.ndarray | None] = []
         self.y: list[float] = []
 
     def __len__(self):
         return len(self.y)
 
-    def add(self, patches: PatchSet, hist: np.ndarray | None, y: float):
+    def add(self, patches: PatchSet, hist, y: float):
         d = patches.patch_px ** 2
         self.luma.append(patches.data[:d].astype(np.uint8))
         self.extra.append(patches.data[d:].copy())
@@ -128,53 +156,54 @@ class _Buffer:
             for lst in (self.luma, self.extra, self.hist, self.y):
                 del lst[0]
 
-    def patches(self, i: int, patch_px: int) -> PatchSet:
-        return PatchSet(np.concatenate([self.luma[i].astype(np.float32), self.extra[i]], axis=0), patch_px)
+    def all_patches(self, patch_px: int) -> PatchSet:
+        return PatchSet(np.concatenate([np.concatenate([a.astype(np.float32), b], axis=0)
+                                        for a, b in zip(self.luma, self.extra)], axis=1), patch_px)
 
 
 class AppearanceSSL:
-    """Online self-supervised appearance model (see module docstring).
+    """Online self-supervised appearance model (see the module docstring).
 
     Parameters
     ----------
-    dictionary : TextonDictionary or None (default: ``TextonDictionary(rng=rng)``)
-    regressor : learner with partial_fit/fit/predict, or None (default LinearRoughnessRegressor())
-    classifier : TextonNaiveBayes or None (default ``TextonNaiveBayes(n_patches=dictionary.n_patches)``)
-    target : "roughness_px" (ε*, px/frame, the paper's) or "roughness_rel" (ε*/mean flow)
+    dictionary : TextonDictionary or None (default :func:`default_dictionary`)
+    regressor : learner with partial_fit/fit/predict or None (default LinearRoughnessRegressor())
+    classifier : TextonNaiveBayes or None (default ``TextonNaiveBayes(kind="gaussian")``)
+    target : "roughness_px" (ε*, px/frame, the paper's) or "roughness_rel" (ε* / mean flow)
     min_flow_px : float, default 1.0 — least mean flow (px/frame) of a training frame
     min_inliers : int, default 0
-    threshold : "otsu" or float — ε_th of the Naive Bayes classes (target units)
-    nb_labels : "flow" or "prediction"
-    buffer_frames : int, default 2000
-    refit_every : int, default 50 — trustworthy frames between threshold / NB refits from the buffer
+    threshold : "otsu" or float — ε̂_th of the Naive Bayes classes (target units)
+    nb_labels : "prediction" (paper) or "flow"
+    discount_unfamiliar : bool, default True — discount the posterior by the familiar fraction
+    buffer_frames : int, default 4000
+    refit_every : int, default 50 — trustworthy frames between threshold / Naive Bayes refits
     min_train : int, default 20 — stored frames needed before the first fit
     concurrent : bool, default False
-    train_window_px : (w, h) or None, default None — window of the training patches; None = the whole
-        image, the field of view the flow's ε* is measured over.  Estimates use the dictionary's
-        ``window_px`` (the central 160 × 120 by default, where the vehicle would land).
-    map_window_px, map_stride_px : dense map window and grid step
-    rng : seed or Generator (used for the default dictionary)
+    train_window_px : (w, h) or None, default None (whole image)
+    map_window_px, map_stride_px : dense map window (full-resolution px) and grid step (px of the
+        dictionary's pyramid level)
+    rng : seed or Generator for the default dictionary
     """
 
     def __init__(self, dictionary=None, regressor=None, classifier=None, target="roughness_px",
-                 min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="flow", buffer_frames=2000,
-                 refit_every=50, min_train=20, concurrent=False, train_window_px=None, map_window_px=50,
-                 map_stride_px=3, rng=None):
+                 min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="prediction",
+                 discount_unfamiliar=True, buffer_frames=4000, refit_every=50, min_train=20,
+                 concurrent=False, train_window_px=None, map_window_px=50, map_stride_px=2, rng=None):
         if target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if nb_labels not in ("flow", "prediction"):
             raise ValueError(f"nb_labels must be 'flow' or 'prediction', got {nb_labels!r}")
         if not (threshold == "otsu" or isinstance(threshold, (int, float))):
             raise ValueError(f"threshold must be 'otsu' or a number, got {threshold!r}")
-        self.dictionary = dictionary if dictionary is not None else TextonDictionary(rng=rng)
+        self.dictionary = dictionary if dictionary is not None else default_dictionary(rng)
         self.regressor = regressor if regressor is not None else LinearRoughnessRegressor()
-        self.classifier = (classifier if classifier is not None
-                           else TextonNaiveBayes(n_patches=self.dictionary.n_patches))
+        self.classifier = classifier if classifier is not None else TextonNaiveBayes(kind="gaussian")
         self.target = target
         self.min_flow_px = float(min_flow_px)
         self.min_inliers = int(min_inliers)
         self.threshold = threshold
         self.nb_labels = nb_labels
+        self.discount_unfamiliar = bool(discount_unfamiliar)
         self.refit_every = int(refit_every)
         self.min_train = int(min_train)
         self.concurrent = bool(concurrent)
@@ -202,7 +231,8 @@ class AppearanceSSL:
 
     # ------------------------------------------------------------------ per frame
     def update(self, image: np.ndarray, flow_fit=None) -> AppearanceEstimate:
-        """Learn from this frame if its flow is trustworthy (and learning is on), then estimate."""
+        """Learn from this frame if its flow is trustworthy (and ``learning_``), then estimate
+        (dictionary window)."""
         D = self.dictionary
         gate = training_gate(flow_fit, self.target, self.min_flow_px, self.min_inliers)
         trained = False
@@ -212,10 +242,7 @@ class AppearanceSSL:
             patches = D.sample(image, window_px=self.train_window_px)
             if not getattr(D, "frozen_", False):
                 D.partial_fit_patches(patches)
-            if hasattr(D, "textons_"):
-                h_train = D.histogram_patches(patches)
-            else:
-                h_train = None
+            h_train = D.histogram_patches(patches) if hasattr(D, "textons_") else None
             if gate.ok:
                 self._buf.add(patches, h_train, gate.target)
                 trained = True
@@ -225,14 +252,18 @@ class AppearanceSSL:
                 self._maybe_refit(trained, h_train, gate.target)
         else:
             train_reason = "learning off"
-        h = D.transform(image) if hasattr(D, "textons_") else None
-        return self._estimate(h, trained, train_reason)
+        return self._estimate(self._window(image), trained, train_reason)
 
-    def estimate(self, image: np.ndarray) -> AppearanceEstimate:
-        """Estimate only: nothing is learned from this frame."""
+    def estimate(self, image: np.ndarray, window_px="default") -> AppearanceEstimate:
+        """Estimate only (nothing is learned) on the dictionary's window or on ``window_px``
+        ((w, h) full-resolution px, None = whole image)."""
+        return self._estimate(self._window(image, window_px), False, "estimate only")
+
+    def _window(self, image, window_px="default"):
         D = self.dictionary
-        h = D.transform(image) if hasattr(D, "textons_") else None
-        return self._estimate(h, False, "estimate only")
+        if not hasattr(D, "textons_"):
+            return None
+        return _histogram_and_familiarity(D, D.sample(image, window_px=window_px))
 
     def _maybe_refit(self, trained: bool, h, y):
         D = self.dictionary
@@ -255,71 +286,79 @@ class AppearanceSSL:
 
     def refit(self):
         """Recompute the stored histograms with the current dictionary, refit the learner on them,
-        then the threshold and the Naive Bayes."""
+        then the thresholds and the Naive Bayes."""
         D = self.dictionary
         buf = self._buf
         if len(buf) == 0 or not hasattr(D, "textons_"):
             return self
-        # all stored patches in one matrix product
-        allp = PatchSet(np.concatenate([buf.patches(i, D.patch_px).data for i in range(len(buf))], axis=1),
-                        D.patch_px)
-        labels = D.label_patches(allp).reshape(len(buf), -1)
+        labels = D.label_patches(buf.all_patches(D.patch_px)).reshape(len(buf), -1)   # one product
         K = int(D.n_textons)
-        counts = np.bincount((labels + K * np.arange(len(buf))[:, None]).ravel(), minlength=len(buf) * K)
-        buf.hist = list(counts.reshape(len(buf), K) / float(labels.shape[1]))
+        rows = K * np.arange(len(buf))[:, None]
+        counts = np.bincount((labels + rows).ravel(), minlength=len(buf) * K).reshape(len(buf), K)
+        buf.hist = list(counts / float(labels.shape[1]))
         self.regressor.fit(np.stack(buf.hist), np.asarray(buf.y))
         self._fit_version = D.version_
         self._refit_classes()
         return self
 
     def _refit_classes(self):
-        """Re-estimate ε_th (Otsu) from the stored ε* and refit the Naive Bayes on the buffer."""
+        """Re-estimate ε̂_th from the buffer; refit the Naive Bayes on it."""
         H = np.stack(self._buf.hist)
         y = np.asarray(self._buf.y)
+        pred = self.regressor.predict(H)
         if self.threshold == "otsu":
             try:
-                self.threshold_ = otsu_threshold(y, log=True)
+                self.threshold_ = otsu_threshold(pred)
             except ValueError:
                 self.threshold_ = float("nan")
         if np.isfinite(self.threshold_):
-            src = y if self.nb_labels == "flow" else self.regressor.predict(H)
-            self.classifier.fit(H, (src > self.threshold_).astype(int))
+            src = y if self.nb_labels == "flow" else pred
+            cls = (src > self.threshold_).astype(int)
+            self.classifier.fit(H, cls)
         self._since_refit = 0
 
-    def _estimate(self, h, trained: bool, train_reason: str) -> AppearanceEstimate:
+    def _estimate(self, hf, trained: bool, train_reason: str) -> AppearanceEstimate:
         D = self.dictionary
         version = int(getattr(D, "version_", 0))
         phase = "regression" if self.fitted else "dictionary"
         nan = float("nan")
-        if h is None:
-            return AppearanceEstimate(nan, nan, nan, np.zeros(0), trained, train_reason, phase, False, version,
-                                      self.n_train, False, "dictionary not initialised")
+        if hf is None:
+            return AppearanceEstimate(nan, nan, nan, nan, np.zeros(0), nan, trained, train_reason, phase,
+                                      False, version, self.n_train, False, "dictionary not initialised")
+        h, familiar = hf
         if not self.fitted:
-            return AppearanceEstimate(nan, nan, nan, h, trained, train_reason, phase, False, version,
-                                      self.n_train, False, "learner not fitted yet")
+            return AppearanceEstimate(nan, nan, nan, nan, h, familiar, trained, train_reason, phase, False,
+                                      version, self.n_train, False, "learner not fitted yet")
         eps = float(self.regressor.predict(h[None])[0])
-        p1 = H = nan
+        p1 = H = H_nb = nan
         if self._nb_ready():
-            p = self.classifier.predict_proba(h[None])[0]
-            p1 = float(p[1])
-            H = float(self.classifier.entropy_bits(h[None])[0])
-        return AppearanceEstimate(eps, p1, H, h, trained, train_reason, phase, version != self._fit_version,
-                                  version, self.n_train, True)
+            p = self.classifier.predict_proba(h[None])
+            H_nb = float(entropy_bits(p)[0])
+            if self.discount_unfamiliar:
+                p = discounted_posterior(p, [familiar])
+            p1 = float(p[0, 1])
+            H = float(entropy_bits(p)[0])
+        return AppearanceEstimate(eps, p1, H, H_nb, h, familiar, trained, train_reason, phase,
+                                  version != self._fit_version, version, self.n_train, True)
 
-    # ------------------------------------------------------------------ maps and batch use
+    # ------------------------------------------------------------------ maps
     def roughness_map(self, image: np.ndarray) -> RoughnessMap:
         """Fast dense ε̂ map of the whole image (see :mod:`mav_ssl.appearance.dense_map`)."""
         if not self.fitted:
             raise ValueError("no roughness map before the learner is fitted")
         return roughness_map(self.dictionary, self.regressor, image, self.map_window_px, self.map_stride_px)
 
-    def histograms(self, images) -> np.ndarray:
-        """Texton distributions of several images (no learning): (n, K)."""
-        return np.stack([self.dictionary.transform(im) for im in images])
+    def obstacle_mask(self, image: np.ndarray) -> np.ndarray:
+        """(H, W) bool: pixels whose 50 × 50 window has ε̂ above ε̂_th (the dense map thresholded
+        like a frame: "obstacle" means the same for a window as for the whole view)."""
+        if not np.isfinite(self.threshold_):
+            raise ValueError("no threshold yet (the learner is not fitted)")
+        return self.roughness_map(image).to_image() > self.threshold_
 
     # ------------------------------------------------------------------ persistence
     def save(self, directory) -> Path:
-        """Save dictionary, learner, classifier and settings into ``directory`` (created)."""
+        """Save dictionary, learner, classifier and settings into ``directory`` (created).
+        The training buffer is not saved."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.dictionary.save(d / "dictionary.npz")
@@ -328,8 +367,10 @@ class AppearanceSSL:
             if self._nb_ready():
                 self.classifier.save(d / "classifier.npz")
         params = dict(target=self.target, min_flow_px=self.min_flow_px, min_inliers=self.min_inliers,
-                      threshold=self.threshold, nb_labels=self.nb_labels, refit_every=self.refit_every,
-                      min_train=self.min_train, concurrent=self.concurrent, map_window_px=self.map_window_px,
+                      threshold=self.threshold, nb_labels=self.nb_labels,
+                      discount_unfamiliar=self.discount_unfamiliar, refit_every=self.refit_every,
+                      min_train=self.min_train, concurrent=self.concurrent,
+                      train_window_px=self.train_window_px, map_window_px=self.map_window_px,
                       map_stride_px=self.map_stride_px, buffer_frames=self._buf.capacity,
                       regressor_kind=type(self.regressor).__name__)
         save_npz(d / "ssl.npz", "AppearanceSSL", params, {},
@@ -338,18 +379,17 @@ class AppearanceSSL:
 
     @classmethod
     def load(cls, directory) -> "AppearanceSSL":
-        """Load what :meth:`save` wrote.  The training buffer is not saved: the loaded model
-        predicts at once and keeps learning online from the next trustworthy frames."""
+        """Load what :meth:`save` wrote.  The loaded model estimates at once and keeps learning
+        online from the next trustworthy frames (its buffer starts empty)."""
         d = Path(directory)
         params, _, sc = load_npz(d / "ssl.npz", "AppearanceSSL")
         kind = params.pop("regressor_kind")
-        buffer_frames = params.pop("buffer_frames")
         D = TextonDictionary.load(d / "dictionary.npz")
         reg_cls = {"LinearRoughnessRegressor": LinearRoughnessRegressor,
                    "KNNRoughnessRegressor": KNNRoughnessRegressor}[kind]
         reg = reg_cls.load(d / "regressor.npz") if (d / "regressor.npz").exists() else None
         nb = TextonNaiveBayes.load(d / "classifier.npz") if (d / "classifier.npz").exists() else None
-        self = cls(D, reg, nb, buffer_frames=buffer_frames, **params)
+        self = cls(D, reg, nb, **params)
         self.threshold_ = float(sc["threshold"])
         self._fit_version = int(sc["fit_version"]) if reg is not None else -1
         return self

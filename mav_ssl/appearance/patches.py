@@ -79,19 +79,22 @@ class PatchSet:
         return PatchSet(np.ascontiguousarray(self.data[:, idx]), self.patch_px)
 
 
-def to_channels(image: np.ndarray, color: str) -> tuple[np.ndarray, np.ndarray | None]:
+def to_channels(image: np.ndarray, color: str, level: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
     """Split an OpenCV image into the planes the texton method uses.
 
     Parameters
     ----------
     image : (H, W) uint8 gray or (H, W, 3) uint8 BGR
     color : "gray" or "yuv"
+    level : int, default 0
+        Gaussian-pyramid level the patches are taken from (``cv2.pyrDown`` applied ``level``
+        times; pixel (i, j) of level L sits at full-resolution pixel (2^L i, 2^L j)).
 
     Returns
     -------
-    luma : (H, W) uint8
-        Grey levels (gray mode) or Y (yuv mode).
-    chroma : (2, H, W) uint8 or None
+    luma : (H', W') uint8
+        Grey levels (gray mode) or Y (yuv mode), ``H' = ceil(H / 2^level)``.
+    chroma : (2, H', W') uint8 or None
         U and V planes for "yuv", None for "gray".
     """
     if color not in COLOR_MODES:
@@ -99,6 +102,10 @@ def to_channels(image: np.ndarray, color: str) -> tuple[np.ndarray, np.ndarray |
     image = np.asarray(image)
     if image.dtype != np.uint8:
         raise ValueError(f"image must be uint8 as OpenCV gives it, got dtype={image.dtype}")
+    if image.ndim not in (2, 3) or image.ndim == 3 and image.shape[2] != 3:
+        raise ValueError(f"image must be (H, W) gray or (H, W, 3) BGR, got shape={image.shape}")
+    for _ in range(int(level)):
+        image = cv2.pyrDown(image)
     if image.ndim == 2:
         if color == "yuv":
             raise ValueError("color='yuv' needs an (H, W, 3) BGR image, got a 2-D gray image")

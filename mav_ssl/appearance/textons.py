@@ -91,25 +91,27 @@ class TextonGrid:
     Attributes
     ----------
     labels : (Hg, Wg) intp
-        Texton index of the patch whose top-left pixel is
+        Texton index of the patch whose top-left pixel (of the pyramid level) is
         ``(origin_yx_px[0] + stride_px*i, origin_yx_px[1] + stride_px*j)``.
-    stride_px, patch_px : int
-    origin_yx_px : (int, int)
-    image_hw : (int, int)
+    stride_px, patch_px : int, pixels of the pyramid level
+    origin_yx_px : (int, int), pixels of the pyramid level
+    level_hw : (int, int), size of the pyramid level the patches come from
+    scale : int, full-resolution pixels per level pixel (2^pyramid_level)
     """
 
     labels: np.ndarray
     stride_px: int
     patch_px: int
     origin_yx_px: tuple[int, int]
-    image_hw: tuple[int, int]
+    level_hw: tuple[int, int]
+    scale: int = 1
 
     def patch_centres_px(self) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinates (row, column) of the grid patches' centres: (Hg,), (Wg,) float64."""
+        """Full-resolution pixel coordinates (row, column) of the grid patches' centres: (Hg,), (Wg,)."""
         Hg, Wg = self.labels.shape
         c = (self.patch_px - 1) / 2.0
-        return (self.origin_yx_px[0] + self.stride_px * np.arange(Hg) + c,
-                self.origin_yx_px[1] + self.stride_px * np.arange(Wg) + c)
+        return (self.scale * (self.origin_yx_px[0] + self.stride_px * np.arange(Hg) + c),
+                self.scale * (self.origin_yx_px[1] + self.stride_px * np.arange(Wg) + c))
 
 
 class TextonDictionary(BaseEstimator):
@@ -154,6 +156,14 @@ class TextonDictionary(BaseEstimator):
     init_patches : int, default 300
         Patches collected before the textons are initialised from them (the first updates only
         collect; the dictionary counts as fitted once initialised).
+    novelty_quantile : float, default 0.99
+        A patch farther from its nearest texton than this quantile of the distances of the
+        patches the dictionary learned from (``novelty_d2_``) matches no texton: it is *novel*.
+        ``histogram_patches(..., novelty=True)`` counts such patches in an extra bin.
+    pyramid_level : int, default 0
+        Patches come from this level of the image's Gaussian pyramid: 1 = the half-resolution
+        image, where a 6 × 6 patch spans 12 × 12 px of the frame.  Windows (``window_px``) and
+        all pixel coordinates in results stay in full-resolution pixels.
     rng : int, numpy Generator or None
         Seeds initialisation and patch sampling.
 
@@ -170,13 +180,16 @@ class TextonDictionary(BaseEstimator):
         Label-change fraction at the last check (nan before the second check).
     frozen_ : bool
     freeze_reason_ : str ("" while learning, "converged", "max_patches" or "manual")
+    novelty_d2_ : float
+        Squared feature distance beyond which a patch is novel (see ``novelty_quantile``),
+        re-measured at every convergence check and at freezing.
     """
 
     def __init__(self, n_textons=30, patch_px=6, method="som", color="gray", n_patches=100,
                  window_px=(160, 120), contrast_eps=8.0, chroma_scale=16.0, som_shape=None,
                  learning_rate=(0.5, 0.005), sigma=None, decay_patches=10000, tol=0.02, patience=2,
                  check_patches=2000, min_patches=None, max_patches=None, init="pca", init_patches=300,
-                 rng=None):
+                 novelty_quantile=0.99, pyramid_level=0, rng=None):
         self.n_textons = n_textons
         self.patch_px = patch_px
         self.method = method
@@ -196,6 +209,8 @@ class TextonDictionary(BaseEstimator):
         self.max_patches = max_patches
         self.init = init
         self.init_patches = init_patches
+        self.novelty_quantile = novelty_quantile
+        self.pyramid_level = pyramid_level
         self.rng = rng
 
     # ------------------------------------------------------------------ set-up
@@ -203,7 +218,22 @@ class TextonDictionary(BaseEstimator):
     def n_features(self) -> int:
         return self.patch_px ** 2 + (2 if self.color == "yuv" else 0)
 
+    @property
+    def scale(self) -> int:
+        """Full-resolution pixels per pixel of the pyramid level the patches come from."""
+        return 1 << int(self.pyramid_level)
+
+    def _channels(self, image):
+        return _p.to_channels(image, self.color, int(self.pyramid_level))
+
+    def _level_window(self, window_px):
+        if window_px is None:
+            return None
+        return (max(int(window_px[0]) // self.scale, 1), max(int(window_px[1]) // self.scale, 1))
+
     def _validate(self):
+        if int(self.pyramid_level) < 0:
+            raise ValueError(f"pyramid_level={self.pyramid_level} should be >= 0.")
         if self.init not in ("pca", "random"):
             raise ValueError(f"init must be 'pca' or 'random', got {self.init!r}")
         if self.method not in METHODS:
@@ -278,6 +308,7 @@ class TextonDictionary(BaseEstimator):
         self._next_check = int(self.check_patches)
         self._n_calm = 0
         self._reservoir = np.empty((0, self.textons_.shape[1]), np.float32)
+        self.novelty_d2_ = float("inf")
         self._build_scorer()
 
     def _build_scorer(self):
@@ -293,7 +324,8 @@ class TextonDictionary(BaseEstimator):
         half_sq = 0.5 * (C * C).sum(axis=1)
         x_max = np.sqrt(d + (2.0 * (128.0 / float(self.chroma_scale)) ** 2 if self.color == "yuv" else 0.0))
         B = x_max * np.sqrt(2.0 * half_sq.max()) + half_sq.max() + 1.0
-        cols = [C[:, :d], -C[:, :d].sum(axis=1, keepdims=True), (B - half_sq)[:, None]]
+        self._B = float(np.float32(B))
+        cols = [C[:, :d], -C[:, :d].sum(axis=1, keepdims=True), (self._B - half_sq)[:, None]]
         if self.color == "yuv":
             cols.append(C[:, d:])
         if C.shape[0] > (1 << _K_BITS):
@@ -322,8 +354,8 @@ class TextonDictionary(BaseEstimator):
         (``window_px``: (w, h), None = whole image, default ``self.window_px``)."""
         self._validate()
         rng = self._ensure_rng()
-        luma, chroma = _p.to_channels(image, self.color)
-        win = _p.central_window(luma.shape, self.window_px if window_px == "default" else window_px)
+        luma, chroma = self._channels(image)
+        win = _p.central_window(luma.shape, self._level_window(self.window_px if window_px == "default" else window_px))
         ys, xs = _p.sample_positions(win, self.patch_px, int(n_patches or self.n_patches), rng)
         return _p.extract_patches(luma, chroma, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale)
 
@@ -397,6 +429,7 @@ class TextonDictionary(BaseEstimator):
         a = _argmax_rows(self._snapshot @ R.T - 0.5 * (self._snapshot ** 2).sum(1)[:, None])
         b = _argmax_rows(self.textons_ @ R.T - 0.5 * (self.textons_ ** 2).sum(1)[:, None])
         self.change_ = float(np.mean(a != b))
+        self._update_novelty()
         self._snapshot = self.textons_.copy()
         self._next_check = self.n_patches_seen_ + int(self.check_patches)
         min_p = self.decay_patches if self.min_patches is None else self.min_patches
@@ -406,9 +439,17 @@ class TextonDictionary(BaseEstimator):
         elif self.max_patches is not None and self.n_patches_seen_ >= self.max_patches:
             self.freeze("max_patches")
 
+    def _update_novelty(self):
+        R = self._reservoir
+        if R.shape[0]:
+            C = self.textons_
+            d2 = (R * R).sum(1)[:, None] - 2.0 * R @ C.T + (C * C).sum(1)[None, :]
+            self.novelty_d2_ = float(np.quantile(d2.min(axis=1), float(self.novelty_quantile)))
+
     def freeze(self, reason: str = "manual"):
         """Stop learning: later ``partial_fit`` calls leave the textons (and ``version_``) unchanged."""
         self._check_fitted()
+        self._update_novelty()
         self.frozen_ = True
         self.freeze_reason_ = reason
         return self
@@ -425,13 +466,29 @@ class TextonDictionary(BaseEstimator):
         return self
 
     # ------------------------------------------------------------------ using it
-    def label_patches(self, patches: _p.PatchSet) -> np.ndarray:
-        """Nearest texton of each patch: (n,) intp."""
+    def label_patches(self, patches: _p.PatchSet, return_d2: bool = False):
+        """Nearest texton of each patch: (n,) intp; with ``return_d2`` also the squared feature
+        distance to it, (n,) float64 (from the same product; accurate to ~1e-3)."""
         self._check_fitted()
         if patches.data.shape[0] != self._scorer.shape[1]:
             raise ValueError(f"patches have {patches.data.shape[0]} rows, this dictionary "
                              f"({self.color}, {self.patch_px} px) expects {self._scorer.shape[1]}")
-        return _argmax_positive_packed(self._scorer @ patches.data)
+        S = self._scorer @ patches.data
+        labels = _argmax_positive_packed(S)
+        if not return_d2:
+            return labels
+        # S now holds the packed scores; the column maximum with its index bits cleared is the
+        # best score s·(x·c - |c|²/2 + B) to 2**-18, and |x - c|² = |x|² - 2 (x·c - |c|²/2).
+        best = (S.view(np.int32).max(axis=0) & np.int32(~((1 << _K_BITS) - 1))).view(np.float32)
+        d = self.patch_px ** 2
+        data = patches.data.astype(np.float64)
+        s = data[d + 1]
+        var = np.maximum(s * s - float(self.contrast_eps) ** 2, 0.0)
+        x2 = d * var / (s * s)
+        if patches.has_chroma:
+            x2 = x2 + (data[d + 2:] ** 2).sum(axis=0) / (s * s)
+        d2 = np.maximum(x2 - 2.0 * (best.astype(np.float64) / s - self._B), 0.0)
+        return labels, d2
 
     def predict_features(self, X: np.ndarray) -> np.ndarray:
         """Nearest texton of feature vectors (n, d) by plain Euclidean distance: (n,) intp."""
@@ -440,9 +497,17 @@ class TextonDictionary(BaseEstimator):
         C = self.textons_
         return _argmax_rows(C @ X.T - 0.5 * (C * C).sum(axis=1)[:, None])
 
-    def histogram_patches(self, patches: _p.PatchSet) -> np.ndarray:
-        """Texton distribution of the given patches: (n_textons,) float64 summing to 1."""
-        return texton_histogram(self.label_patches(patches), int(self.n_textons))
+    def histogram_patches(self, patches: _p.PatchSet, novelty: bool = False) -> np.ndarray:
+        """Texton distribution of the given patches: (n_textons,) float64 summing to 1.
+
+        ``novelty=True``: (n_textons + 1,) where the last bin is the fraction of novel patches
+        (farther than ``novelty_d2_`` from every texton) and the others count the rest.
+        """
+        K = int(self.n_textons)
+        if not novelty:
+            return texton_histogram(self.label_patches(patches), K)
+        labels, d2 = self.label_patches(patches, return_d2=True)
+        return texton_histogram(np.where(d2 > self.novelty_d2_, K, labels), K + 1)
 
     def transform(self, image: np.ndarray, n_patches: int | None = None, window_px="default") -> np.ndarray:
         """Texton distribution of ``image``: ``n_patches`` random patches of the window, (K,) float64."""
@@ -450,13 +515,14 @@ class TextonDictionary(BaseEstimator):
         return self.histogram_patches(self.sample(image, n_patches, window_px))
 
     def label_image(self, image: np.ndarray, stride_px: int = 1) -> TextonGrid:
-        """Nearest texton of every patch on a grid of step ``stride_px`` over the whole image."""
+        """Nearest texton of every patch on a grid of step ``stride_px`` (pixels of the pyramid
+        level) over the whole image."""
         self._check_fitted()
-        luma, chroma = _p.to_channels(image, self.color)
+        luma, chroma = self._channels(image)
         ps, (Hg, Wg), origin = _p.extract_grid(luma, chroma, self.patch_px, int(stride_px),
                                                self.contrast_eps, self.chroma_scale)
         return TextonGrid(self.label_patches(ps).reshape(Hg, Wg), int(stride_px), int(self.patch_px),
-                          origin, luma.shape)
+                          origin, luma.shape, self.scale)
 
     def quantization_error(self, X: np.ndarray) -> float:
         """Mean squared distance of feature vectors to their nearest texton."""
@@ -482,7 +548,7 @@ class TextonDictionary(BaseEstimator):
                         {"version": self.version_, "n_patches_seen": self.n_patches_seen_,
                          "n_updates": self.n_updates_, "change": self.change_, "frozen": self.frozen_,
                          "freeze_reason": self.freeze_reason_, "next_check": self._next_check,
-                         "n_calm": self._n_calm})
+                         "n_calm": self._n_calm, "novelty_d2": self.novelty_d2_})
 
     @classmethod
     def load(cls, path) -> "TextonDictionary":
@@ -500,5 +566,6 @@ class TextonDictionary(BaseEstimator):
         self.freeze_reason_ = str(sc["freeze_reason"])
         self._next_check = int(sc["next_check"])
         self._n_calm = int(sc["n_calm"])
+        self.novelty_d2_ = float(sc["novelty_d2"])
         self._build_scorer()
         return self

@@ -22,7 +22,7 @@ from sklearn.base import BaseEstimator, ClassifierMixin
 
 from ._io import load_npz, save_npz
 
-__all__ = ["TextonNaiveBayes", "entropy_bits", "otsu_threshold"]
+__all__ = ["TextonNaiveBayes", "entropy_bits", "otsu_threshold", "discounted_posterior"]
 
 
 def entropy_bits(proba: np.ndarray) -> np.ndarray:
@@ -35,31 +35,56 @@ def entropy_bits(proba: np.ndarray) -> np.ndarray:
     return -t.sum(axis=1)
 
 
-def otsu_threshold(values: np.ndarray, n_bins: int = 256, log: bool = False) -> float:
+def otsu_threshold(values: np.ndarray, n_bins: int = 256, log: bool = False, weights=None) -> float:
     """Threshold splitting 1-D values into two classes with maximal between-class variance (Otsu).
 
     ``log=True`` splits ``log(values)`` (positive values only) and returns the threshold in the
-    original unit: the right choice for the flow roughness ε*, whose flat-ground noise floor and
-    obstacle values lie decades apart.  Used on the training frames' ε* to set ε̂_th without
-    ground truth.
+    original unit.  ``weights`` (same shape as ``values``) weight each value (default 1).  Used to
+    set ε̂_th and the dense map's threshold from training data alone, without ground truth.
     """
     v = np.asarray(values, dtype=np.float64).reshape(-1)
-    v = v[np.isfinite(v)]
+    wts = np.ones_like(v) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if wts.shape != v.shape:
+        raise ValueError(f"weights shape {wts.shape} != values shape {v.shape}")
+    ok = np.isfinite(v) & (wts > 0)
     if log:
-        v = np.log(v[v > 0])
+        ok &= v > 0
+    v, wts = v[ok], wts[ok]
+    if log:
+        v = np.log(v)
     if v.size < 2 or np.ptp(v) == 0:
         raise ValueError(f"need >= 2 distinct finite values for a threshold, got {v.size} values")
-    hist, edges = np.histogram(v, bins=n_bins)
+    hist, edges = np.histogram(v, bins=n_bins, weights=wts)
     centres = 0.5 * (edges[:-1] + edges[1:])
     w0 = np.cumsum(hist)
-    w1 = v.size - w0
+    w1 = w0[-1] - w0
     s0 = np.cumsum(hist * centres)
-    m0 = s0 / np.maximum(w0, 1)
-    m1 = (s0[-1] - s0) / np.maximum(w1, 1)
+    m0 = s0 / np.where(w0 > 0, w0, 1)
+    m1 = (s0[-1] - s0) / np.where(w1 > 0, w1, 1)
     between = w0 * w1 * (m0 - m1) ** 2
-    between[(w0 == 0) | (w1 == 0)] = -1
+    between[(w0 <= 0) | (w1 <= 1e-12 * w0[-1])] = -1
     t = float(edges[int(np.argmax(between)) + 1])
     return float(np.exp(t)) if log else t
+
+
+def discounted_posterior(proba: np.ndarray, familiar_fraction, prior=(0.5, 0.5)) -> np.ndarray:
+    """Posterior of a classifier that only knows the *familiar* part of its input.
+
+    With probability ``f`` (the fraction of the frame's patches that match a texton) the frame is
+    the kind of input the classifier learned and its posterior applies; otherwise it is out of the
+    learned domain and nothing is known beyond the prior::
+
+        p(C | q) = f · p_NB(C | q) + (1 - f) · p(C)
+
+    A frame of mostly unfamiliar texture thus gets a posterior near the prior — high entropy — even
+    where the Naive Bayes alone would be confidently wrong (Ho et al. 2015 §IV: detect when the
+    learned mapping receives different inputs).  The arg-max class never changes.
+
+    proba : (n, 2); familiar_fraction : (n,) in [0, 1].  Returns (n, 2).
+    """
+    P = np.asarray(proba, dtype=np.float64)
+    f = np.clip(np.asarray(familiar_fraction, dtype=np.float64).reshape(-1, 1), 0.0, 1.0)
+    return f * P + (1.0 - f) * np.asarray(prior, dtype=np.float64)[None, :]
 
 
 class TextonNaiveBayes(ClassifierMixin, BaseEstimator):

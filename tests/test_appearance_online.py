@@ -1,0 +1,203 @@
+"""AppearanceSSL in the loop: phases, the training gate, learning a known relation, dictionary
+changes, unfamiliar input, save/load."""
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from mav_ssl.appearance.online import AppearanceSSL, training_gate
+from mav_ssl.appearance.textons import texton_histogram
+
+TEX = Path(__file__).resolve().parents[1] / "mav_ssl" / "sim" / "data" / "textures"
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    with threadpool_limits(1):
+        yield
+
+
+@dataclass(frozen=True)
+class Fit:
+    """The FlowFit fields the appearance reads."""
+
+    roughness_px: float
+    mean_flow_px: float = 3.0
+    n_inliers: int = 60
+    valid: bool = True
+    reason: str = ""
+    roughness_rel: float = float("nan")
+
+
+def _tex(name, tint):
+    img = cv2.imread(str(TEX / name), cv2.IMREAD_COLOR)
+    img = np.tile(img, (2, 2, 1))[:480, :640]
+    return np.clip(img * np.asarray(tint)[None, None, :], 0, 255).astype(np.uint8)
+
+
+GRASS = _tex("grass.png", (0.55, 0.95, 0.65))
+BRICK = _tex("brick.png", (0.75, 0.81, 1.03))
+
+
+def _frame(rng, ground=GRASS, obstacle=BRICK):
+    """A 320x240 view: ground with a rectangle of obstacle texture; returns (image, fraction)."""
+    y0, x0 = rng.integers(0, 240), rng.integers(0, 320)
+    img = ground[y0:y0 + 240, x0:x0 + 320].copy()
+    frac = 0.0
+    if rng.random() < 0.7:
+        h, w = rng.integers(30, 200), rng.integers(30, 280)
+        y, x = rng.integers(0, 240 - h), rng.integers(0, 320 - w)
+        img[y:y + h, x:x + w] = obstacle[y:y + h, x:x + w]
+        frac = h * w / (240 * 320)
+    return img, frac
+
+
+def _roughness(frac, rng):
+    return 0.06 + 1.2 * frac + 0.01 * rng.standard_normal()
+
+
+def _trained(n_frames=500, seed=0, **kw):
+    rng = np.random.default_rng(seed)
+    S = AppearanceSSL(rng=seed, **kw)
+    for _ in range(n_frames):
+        img, frac = _frame(rng)
+        S.update(img, Fit(_roughness(frac, rng)))
+    return S, rng
+
+
+def test_training_gate():
+    assert training_gate(None).reason == "no flow"
+    assert "invalid" in training_gate(Fit(0.1, valid=False, reason="too few corners")).reason
+    assert "motion" in training_gate(Fit(0.1, mean_flow_px=0.2)).reason
+    assert "inliers" in training_gate(Fit(0.1, n_inliers=3), min_inliers=10).reason
+    assert "finite" in training_gate(Fit(float("nan"))).reason
+    g = training_gate(Fit(0.25))
+    assert g.ok and g.target == 0.25
+    assert training_gate(Fit(0.25, roughness_rel=0.08), target="roughness_rel").target == 0.08
+
+
+def test_phases_then_a_learned_relation_used_in_hover():
+    rng = np.random.default_rng(1)
+    S = AppearanceSSL(rng=1)
+    img, frac = _frame(rng)
+    e = S.update(img, Fit(_roughness(frac, rng)))
+    assert not e.valid and e.reason == "dictionary not initialised" and e.trained
+    phases = []
+    for _ in range(600):
+        img, frac = _frame(rng)
+        e = S.update(img, Fit(_roughness(frac, rng)))
+        phases.append(e.phase)
+    D = S.dictionary
+    assert D.frozen_ and D.freeze_reason_ == "converged"
+    assert phases[0] == "dictionary" and phases[-1] == "regression"
+    # every stored frame taught the learner once the dictionary froze (refit on recomputed histograms)
+    assert S.regressor.n_samples_seen_ == S.n_train == 601
+    # hover: no flow at all — appearance still answers, and tracks the true fraction
+    fr, est = [], []
+    for _ in range(150):
+        img, frac = _frame(rng)
+        e = S.update(img, None)
+        assert not e.trained and e.train_reason == "no flow" and e.valid
+        fr.append(frac)
+        est.append(S.estimate(img, window_px=None).roughness)
+    assert np.corrcoef(fr, est)[0, 1] > 0.9
+    fr, est = np.array(fr), np.array(est)
+    # and in the learner's unit: ε̂ ≈ 0.06 + 1.2·fraction
+    assert np.median(np.abs(est - (0.06 + 1.2 * fr))) < 0.05
+
+
+def test_untrustworthy_frames_never_teach():
+    rng = np.random.default_rng(2)
+    S = AppearanceSSL(rng=2)
+    for i in range(600):
+        img, frac = _frame(rng)
+        if i % 3 == 0:   # poisoned labels on frames the gate must reject
+            bad = [Fit(100.0, valid=False, reason="x"), Fit(100.0, mean_flow_px=0.1), None][(i // 3) % 3]
+            e = S.update(img, bad)
+            assert not e.trained
+        else:
+            S.update(img, Fit(_roughness(frac, rng)))
+    assert S.n_train == 400
+    H = np.stack([S.estimate(_frame(rng)[0], window_px=None).histogram for _ in range(50)])
+    assert S.regressor.predict(H).max() < 2.0
+
+
+def test_a_changed_dictionary_recomputes_the_training_histograms():
+    S, rng = _trained()
+    D = S.dictionary
+    v0 = D.version_
+    D.unfreeze()
+    for _ in range(30):
+        img, frac = _frame(rng)
+        e = S.update(img, Fit(_roughness(frac, rng)))
+    assert D.version_ > v0 and not D.frozen_
+    assert S._fit_version == v0           # learners untouched while the dictionary moves ...
+    D.freeze()
+    img, frac = _frame(rng)
+    S.update(img, Fit(_roughness(frac, rng)))
+    assert S._fit_version == D.version_   # ... and refitted once it settles
+    # the stored histograms are those of the stored patches under the new dictionary
+    buf = S._buf
+    P = buf.all_patches(D.patch_px)
+    n = buf.luma[0].shape[1]
+    for i in (0, len(buf) // 2, len(buf) - 1):
+        sl = P.take(np.arange(i * n, (i + 1) * n))
+        np.testing.assert_allclose(buf.hist[i], texton_histogram(D.label_patches(sl), D.n_textons))
+
+
+def test_concurrent_mode_learns_before_the_dictionary_freezes():
+    rng = np.random.default_rng(3)
+    S = AppearanceSSL(rng=3, concurrent=True, refit_every=25)
+    stale = []
+    for _ in range(200):
+        img, frac = _frame(rng)
+        e = S.update(img, Fit(_roughness(frac, rng)))
+        if e.valid:
+            stale.append(e.stale)
+    assert not S.dictionary.frozen_         # 200 frames: still learning textons ...
+    assert S.fitted and any(stale)          # ... yet a (flagged) estimate is available
+
+
+def test_unfamiliar_texture_raises_the_entropy():
+    S, rng = _trained()
+    S.learning_ = False
+    wood = _tex("graffiti.jpg", (1.0, 1.0, 1.0))
+    gravel = _tex("gravel.png", (1.1, 0.95, 0.85))
+    H_known, H_new, f_known, f_new = [], [], [], []
+    for _ in range(60):
+        a = S.estimate(_frame(rng)[0], window_px=None)
+        b = S.estimate(_frame(rng, gravel, wood)[0], window_px=None)
+        H_known.append(a.entropy_bits)
+        H_new.append(b.entropy_bits)
+        f_known.append(a.familiar_fraction)
+        f_new.append(b.familiar_fraction)
+    assert np.mean(f_known) > 0.9 and np.mean(f_new) < 0.5
+    assert np.mean(H_new) > np.mean(H_known) + 0.2
+
+
+def test_save_load(tmp_path):
+    S, rng = _trained()
+    S.save(tmp_path / "m")
+    T = AppearanceSSL.load(tmp_path / "m")
+    H = np.stack([S.estimate(_frame(rng)[0], window_px=None).histogram for _ in range(20)])
+    np.testing.assert_allclose(T.regressor.predict(H), S.regressor.predict(H))
+    np.testing.assert_allclose(T.classifier.predict_proba(H), S.classifier.predict_proba(H))
+    assert T.threshold_ == S.threshold_ and T.fitted
+    img = _frame(rng)[0]
+    np.testing.assert_array_equal(T.dictionary.label_image(img, 2).labels, S.dictionary.label_image(img, 2).labels)
+    np.testing.assert_allclose(T.roughness_map(img).values, S.roughness_map(img).values)
+    # the loaded model keeps learning
+    img, frac = _frame(rng)
+    assert T.update(img, Fit(_roughness(frac, rng))).trained
+
+
+def test_bad_configuration_raises():
+    with pytest.raises(ValueError, match="target"):
+        AppearanceSSL(target="eps")
+    with pytest.raises(ValueError, match="threshold"):
+        AppearanceSSL(threshold="median")
+    with pytest.raises(ValueError, match="learner is not fitted|before the learner"):
+        AppearanceSSL().roughness_map(GRASS[:240, :320])
