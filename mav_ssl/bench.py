@@ -110,6 +110,7 @@ def bench_flow(camera, flight, grays) -> dict:
 def add_arguments(parser) -> None:
     parser.add_argument("--frames", type=int, default=60, help="frames in the standard sequence (default 60)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the rendered sequence (default 0)")
+    parser.add_argument("--no-appearance", action="store_true", help="time the flow stages only")
 
 
 def run(args) -> dict:
@@ -127,12 +128,23 @@ def run(args) -> dict:
             "fit": flow["fit"],
         }
         stages["flow_total"] = stages["track"] + stages["derotate"] + stages["fit"]
+        baselines, ratios = {}, {}
+        if not args.no_appearance:
+            from .appearance.bench import bench_appearance
+
+            info("timing appearance stages ...")
+            app = bench_appearance([r.image for r in renders], seed=args.seed)
+            stages.update(app["stages_ms"])
+            baselines.update(app["baselines_ms"])
+            if stages.get("map"):
+                ratios["sliding_window_map_over_map"] = baselines["sliding_window_map"] / stages["map"]
     return {
         "frame": [camera.width_px, camera.height_px],
         "frames": len(grays),
         "corners": flow["corners"],
         "threads": {"opencv": 1, "blas": 1},
         "stages_ms": stages,
-        "baselines_ms": {},
+        "baselines_ms": baselines,
+        "ratios": ratios,
         "sequence": dict(STANDARD, seed=args.seed, cpu_count=os.cpu_count()),
     }

@@ -16,6 +16,7 @@ from . import __version__
 # run(args) -> dict. Imported only when chosen, so one suite's dependencies never slow another.
 EVAL_SUITES = {
     "flow": ("mav_ssl.eval.flow", "flow roughness, divergence, derotation and slope on rendered flights"),
+    "appearance": ("mav_ssl.eval.appearance", "self-supervised obstacle appearance (textons, learner, Naive Bayes, dense map) learnt from flow"),
     "surfaces": ("mav_ssl.eval.surfaces", "traversable-surface classification (Low & Manzanera) on a landing field and a corridor"),
 }
 
