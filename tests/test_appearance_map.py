@@ -77,9 +77,10 @@ def test_map_coordinates_and_resampling(level, window, stride):
     # a window's centre is the mean of the centres of the patches it averages (full-resolution px)
     s = D.scale
     for cell in [(16, 25), (M.values.shape[0] // 2, M.values.shape[1] // 2)]:   # interior: window not clipped
-        ys, xs = dm.window_cells(D._channels(img)[0].shape, 6, stride, window // s, cell)
-        assert M.centres_y_px[cell[0]] == pytest.approx(s * (ys.mean() + 2.5))
-        assert M.centres_x_px[cell[1]] == pytest.approx(s * (xs.mean() + 2.5))
+        ys, xs = dm.window_cells(D.channels(img)[0].shape, 6, stride, window // s, cell)
+        # a level pixel is the mean of an s x s block: its centre is s·i + (s - 1)/2
+        assert M.centres_y_px[cell[0]] == pytest.approx(s * (ys.mean() + 2.5) + (s - 1) / 2)
+        assert M.centres_x_px[cell[1]] == pytest.approx(s * (xs.mean() + 2.5) + (s - 1) / 2)
     # to_image is bilinear interpolation between window centres, edges held (independent: scipy)
     yy, xx = np.mgrid[0:240, 0:320]
     fy = (yy - M.centres_y_px[0]) / M.step_px

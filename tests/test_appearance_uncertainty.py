@@ -108,3 +108,26 @@ def test_discounted_posterior_moves_toward_the_prior_only():
     Q = discounted_posterior(P, g.uniform(0, 1, 500))
     assert np.all((P[:, 1] > 0.5) == (Q[:, 1] > 0.5) | np.isclose(Q[:, 1], 0.5))
     assert np.all(entropy_bits(Q) >= entropy_bits(P) - 1e-12)
+
+
+def test_binned_nb_equals_a_histogram_density_reference():
+    # prtools' naivebc: per feature and class, a Laplace-smoothed histogram of equal-width bins
+    # between the training extremes; the posterior multiplies them (equal priors)
+    rng = np.random.default_rng(6)
+    X, y = _two_class_histograms(rng, n=300, k=6)
+    nb = TextonNaiveBayes(kind="binned", n_bins=8, alpha=1.0).fit(X, y)
+    Xq = np.r_[X[:30], [[2.0] * 6, [-1.0] * 6]]               # incl. values beyond the training range
+    ref = np.zeros((len(Xq), 2))
+    for j in range(X.shape[1]):
+        edges = np.linspace(X[:, j].min(), X[:, j].max(), 9)
+        for c in (0, 1):
+            counts, _ = np.histogram(X[y == c, j], bins=edges)
+            p = (counts + 1.0) / (np.sum(y == c) + 8.0)
+            b = np.clip(np.searchsorted(edges, Xq[:, j], side="right") - 1, 0, 7)
+            ref[:, c] += np.log(p[b])
+    ref = np.exp(ref - ref.max(1, keepdims=True))
+    ref /= ref.sum(1, keepdims=True)
+    np.testing.assert_allclose(nb.predict_proba(Xq), ref, atol=1e-9)
+    # online: the first batch fixes the bins, later ones add counts
+    online = TextonNaiveBayes(kind="binned", n_bins=8).partial_fit(X[:150], y[:150]).partial_fit(X[150:], y[150:])
+    assert online.bin_count_.sum() == X.size

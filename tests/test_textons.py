@@ -168,7 +168,8 @@ def test_dense_and_sparse_paths_label_identically(color, stride):
     i, j = rng.integers(0, Hg, 500), rng.integers(0, Wg, 500)
     ys, xs = grid.origin_yx_px[0] + stride * i, grid.origin_yx_px[1] + stride * j
     luma, chroma = P.to_channels(img, color)
-    ps = P.extract_patches(luma, chroma, ys, xs, D.patch_px, D.contrast_eps, D.chroma_scale)
+    ps = P.extract_patches(luma, P.chroma_patch_sums(chroma, D.patch_px), ys, xs, D.patch_px, D.contrast_eps,
+                           D.chroma_scale)
     np.testing.assert_array_equal(D.label_patches(ps), grid.labels[i, j])
 
 

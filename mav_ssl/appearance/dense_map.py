@@ -133,7 +133,7 @@ def window_regression(dictionary: TextonDictionary, regressor, image: np.ndarray
 
     ``cells`` : (n, 2) grid indices (row, col); ``window_px`` full-resolution pixels.  Returns (n,).
     """
-    luma, chroma = dictionary._channels(image)
+    luma, chroma = dictionary.channels(image)
     out = []
     for cell in np.asarray(cells).reshape(-1, 2):
         ys, xs = window_cells(luma.shape, dictionary.patch_px, stride_px, window_px // dictionary.scale, cell)
@@ -154,7 +154,7 @@ def sliding_window_map(dictionary: TextonDictionary, regressor, image: np.ndarra
     learner (linear or kNN).
     """
     rng = np.random.default_rng(rng)
-    luma, chroma = dictionary._channels(image)
+    luma, chroma = dictionary.channels(image)
     sc = dictionary.scale
     win, step = int(window_px) // sc, max(int(step_px) // sc, 1)   # in pixels of the pyramid level
     H, W = luma.shape
@@ -176,4 +176,6 @@ def sliding_window_map(dictionary: TextonDictionary, regressor, image: np.ndarra
     Q = counts.reshape(n_win, K) / float(n_patches)
     values = np.asarray(regressor.predict(Q), dtype=np.float64).reshape(WY.shape)
     c = (win - 1) / 2.0
-    return RoughnessMap(values, sc * (wy + c), sc * (wx + c), int(window_px), int(step * sc), image.shape[:2])
+    off = (sc - 1) / 2.0   # a level pixel is the mean of an sc x sc block of the frame
+    return RoughnessMap(values, sc * (wy + c) + off, sc * (wx + c) + off, int(window_px), int(step * sc),
+                        image.shape[:2])

@@ -48,7 +48,7 @@ from .dense_map import RoughnessMap, roughness_map
 from .patches import PatchSet
 from .regression import KNNRoughnessRegressor, LinearRoughnessRegressor
 from .textons import TextonDictionary, texton_histogram
-from .uncertainty import TextonNaiveBayes, discounted_posterior, entropy_bits, otsu_threshold
+from .uncertainty import TextonNaiveBayes, binary_entropy_bits, otsu_threshold
 
 __all__ = ["AppearanceSSL", "AppearanceEstimate", "TrainingGate", "training_gate", "default_dictionary"]
 
@@ -180,15 +180,16 @@ class AppearanceSSL:
     min_train : int, default 20 — stored frames needed before the first fit
     concurrent : bool, default False
     train_window_px : (w, h) or None, default None (whole image)
-    map_window_px, map_stride_px : dense map window (full-resolution px) and grid step (px of the
-        dictionary's pyramid level)
+    map_window_px, map_stride_px : dense map window (full-resolution px, default 50 as the paper) and
+        grid step (px of the dictionary's pyramid level, default 3: with the default dictionary a
+        50 × 50 window then averages 7 × 7 = 49 patches — the paper's 50 — and the map has a 6 px step)
     rng : seed or Generator for the default dictionary
     """
 
     def __init__(self, dictionary=None, regressor=None, classifier=None, target="roughness_px",
                  min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="prediction",
                  discount_unfamiliar=True, buffer_frames=4000, refit_every=50, min_train=20,
-                 concurrent=False, train_window_px=None, map_window_px=50, map_stride_px=2, rng=None):
+                 concurrent=False, train_window_px=None, map_window_px=50, map_stride_px=3, rng=None):
         if target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if nb_labels not in ("flow", "prediction"):
@@ -237,9 +238,19 @@ class AppearanceSSL:
         gate = training_gate(flow_fit, self.target, self.min_flow_px, self.min_inliers)
         trained = False
         train_reason = gate.reason
+        if not (self.learning_ or hasattr(D, "textons_")):
+            return self._estimate(None, False, "learning off")
+        channels = D.channels(image)   # once per frame: colour conversion and pyramid level
+        # one extraction for both patch sets: training (the flow's field of view, so that q and ε*
+        # describe the same area) and estimate (the dictionary's window)
+        ys1, xs1 = (D.random_positions(channels, window_px=self.train_window_px) if self.learning_
+                    else (np.zeros(0, np.intp), np.zeros(0, np.intp)))
+        ys2, xs2 = D.random_positions(channels)
+        both = D.extract(channels, np.r_[ys1, ys2], np.r_[xs1, xs2])
+        n1 = ys1.size
+        window = both.take(slice(n1, None))
         if self.learning_:
-            # training patches from the flow's field of view, so that q and ε* describe the same area
-            patches = D.sample(image, window_px=self.train_window_px)
+            patches = both.take(slice(0, n1))
             if not getattr(D, "frozen_", False):
                 D.partial_fit_patches(patches)
             h_train = D.histogram_patches(patches) if hasattr(D, "textons_") else None
@@ -252,18 +263,21 @@ class AppearanceSSL:
                 self._maybe_refit(trained, h_train, gate.target)
         else:
             train_reason = "learning off"
-        return self._estimate(self._window(image), trained, train_reason)
+        hf = _histogram_and_familiarity(D, window) if hasattr(D, "textons_") else None
+        return self._estimate(hf, trained, train_reason)
 
     def estimate(self, image: np.ndarray, window_px="default") -> AppearanceEstimate:
         """Estimate only (nothing is learned) on the dictionary's window or on ``window_px``
         ((w, h) full-resolution px, None = whole image)."""
-        return self._estimate(self._window(image, window_px), False, "estimate only")
+        D = self.dictionary
+        ch = D.channels(image) if hasattr(D, "textons_") else None
+        return self._estimate(self._window(ch, window_px), False, "estimate only")
 
-    def _window(self, image, window_px="default"):
+    def _window(self, channels, window_px="default"):
         D = self.dictionary
         if not hasattr(D, "textons_"):
             return None
-        return _histogram_and_familiarity(D, D.sample(image, window_px=window_px))
+        return _histogram_and_familiarity(D, D.sample_channels(channels, window_px=window_px))
 
     def _maybe_refit(self, trained: bool, h, y):
         D = self.dictionary
@@ -332,12 +346,11 @@ class AppearanceSSL:
         eps = float(self.regressor.predict(h[None])[0])
         p1 = H = H_nb = nan
         if self._nb_ready():
-            p = self.classifier.predict_proba(h[None])
-            H_nb = float(entropy_bits(p)[0])
-            if self.discount_unfamiliar:
-                p = discounted_posterior(p, [familiar])
-            p1 = float(p[0, 1])
-            H = float(entropy_bits(p)[0])
+            q1 = float(self.classifier.predict_proba(h[None])[0, 1])
+            H_nb = binary_entropy_bits(q1)
+            # discounted_posterior for two classes and an even prior, in scalar math
+            p1 = familiar * q1 + (1.0 - familiar) * 0.5 if self.discount_unfamiliar else q1
+            H = binary_entropy_bits(p1)
         return AppearanceEstimate(eps, p1, H, H_nb, h, familiar, trained, train_reason, phase,
                                   version != self._fit_version, version, self.n_train, True)
 

@@ -32,6 +32,7 @@ __all__ = [
     "sample_positions",
     "extract_patches",
     "patch_sums",
+    "chroma_patch_sums",
     "grid_shape",
     "grid_origin",
     "extract_grid",
@@ -87,15 +88,16 @@ def to_channels(image: np.ndarray, color: str, level: int = 0) -> tuple[np.ndarr
     image : (H, W) uint8 gray or (H, W, 3) uint8 BGR
     color : "gray" or "yuv"
     level : int, default 0
-        Gaussian-pyramid level the patches are taken from (``cv2.pyrDown`` applied ``level``
-        times; pixel (i, j) of level L sits at full-resolution pixel (2^L i, 2^L j)).
+        Pyramid level the patches are taken from: the image halved ``level`` times by 2 × 2 block
+        averaging (``cv2.INTER_AREA``; 7x cheaper than ``cv2.pyrDown`` and as good for texture
+        statistics).  Pixel (i, j) of level L is the mean of the 2^L × 2^L block whose top-left
+        full-resolution pixel is (2^L i, 2^L j), so its centre is at 2^L i + (2^L - 1)/2.
 
     Returns
     -------
     luma : (H', W') uint8
-        Grey levels (gray mode) or Y (yuv mode), ``H' = ceil(H / 2^level)``.
-    chroma : (2, H', W') uint8 or None
-        U and V planes for "yuv", None for "gray".
+        Grey levels (gray mode) or Y (yuv mode), ``H' = floor(H / 2^level)``.
+    chroma : (U, V) two (H', W') uint8 planes for "yuv", None for "gray".
     """
     if color not in COLOR_MODES:
         raise ValueError(f"color must be one of {COLOR_MODES}, got {color!r}")
@@ -105,7 +107,10 @@ def to_channels(image: np.ndarray, color: str, level: int = 0) -> tuple[np.ndarr
     if image.ndim not in (2, 3) or image.ndim == 3 and image.shape[2] != 3:
         raise ValueError(f"image must be (H, W) gray or (H, W, 3) BGR, got shape={image.shape}")
     for _ in range(int(level)):
-        image = cv2.pyrDown(image)
+        h, w = image.shape[:2]
+        if h < 2 or w < 2:
+            raise ValueError(f"image {w}x{h} px is too small for pyramid level {level}")
+        image = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     if image.ndim == 2:
         if color == "yuv":
             raise ValueError("color='yuv' needs an (H, W, 3) BGR image, got a 2-D gray image")
@@ -114,8 +119,8 @@ def to_channels(image: np.ndarray, color: str, level: int = 0) -> tuple[np.ndarr
         raise ValueError(f"image must be (H, W) gray or (H, W, 3) BGR, got shape={image.shape}")
     if color == "gray":
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), None
-    yuv = cv2.cvtColor(image, cv2.COLOR_BGR2YUV)
-    return np.ascontiguousarray(yuv[..., 0]), np.ascontiguousarray(np.moveaxis(yuv[..., 1:], 2, 0))
+    Y, U, V = cv2.split(cv2.cvtColor(image, cv2.COLOR_BGR2YUV))   # (numpy copies of channel views are slow)
+    return Y, (U, V)
 
 
 def patch_sums(plane: np.ndarray, patch_px: int, square: bool = False) -> np.ndarray:
@@ -150,6 +155,13 @@ def sample_positions(window: tuple[int, int, int, int], patch_px: int, n: int,
     return ys, xs
 
 
+def _exact_sums(luma_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column sums and sums of squares of a (p², n) float32 matrix of grey levels.  Every partial
+    sum is an integer below 2**24 (36 · 255² < 2.4e6), so float32 gives them exactly in any
+    summation order: the sparse and the dense paths get identical statistics."""
+    return luma_p.sum(axis=0).astype(np.float64), (luma_p * luma_p).sum(axis=0).astype(np.float64)
+
+
 def _fill_stats(buf: np.ndarray, d: int, sums: np.ndarray, sqsums: np.ndarray, contrast_eps: float,
                 chroma_sums: np.ndarray | None, chroma_scale: float) -> None:
     """Write the mean, contrast and scaled-chroma rows of a patch matrix from exact patch sums."""
@@ -162,33 +174,37 @@ def _fill_stats(buf: np.ndarray, d: int, sums: np.ndarray, sqsums: np.ndarray, c
         buf[d + 2:] = (chroma_sums * (1.0 / d) - 128.0) * (s * (1.0 / chroma_scale))
 
 
-def extract_patches(luma: np.ndarray, chroma: np.ndarray | None, ys: np.ndarray, xs: np.ndarray,
+def chroma_patch_sums(chroma, patch_px: int):
+    """(U_sums, V_sums): two (H, W) int32 planes, the sums of U and V over the patch whose top-left
+    pixel is (y, x) (exact), or None for gray.  Computed once per frame; both patch paths sample it."""
+    if chroma is None:
+        return None
+    return tuple(cv2.boxFilter(c, cv2.CV_32S, (patch_px, patch_px), anchor=(0, 0), normalize=False,
+                               borderType=cv2.BORDER_CONSTANT) for c in chroma)
+
+
+def extract_patches(luma: np.ndarray, chroma_sums: np.ndarray | None, ys: np.ndarray, xs: np.ndarray,
                     patch_px: int, contrast_eps: float, chroma_scale: float) -> PatchSet:
     """Patches with top-left corners ``(ys[i], xs[i])``: one fancy-indexing gather.
 
-    ``luma``, ``chroma`` as returned by :func:`to_channels`.
+    ``luma`` from :func:`to_channels`, ``chroma_sums`` from :func:`chroma_patch_sums` (None: gray).
     """
     ys = np.asarray(ys, dtype=np.intp).reshape(-1)
     xs = np.asarray(xs, dtype=np.intp).reshape(-1)
     H, W = luma.shape
     p = int(patch_px)
     d = p * p
-    buf = np.empty((d + (2 if chroma is None else 4), ys.size), np.float32)
+    buf = np.empty((d + (2 if chroma_sums is None else 4), ys.size), np.float32)
     if ys.size == 0:
         return PatchSet(buf, p)
     if ys.min() < 0 or xs.min() < 0 or ys.max() + p > H or xs.max() + p > W:
         raise ValueError(f"patch corners must keep {p} px patches inside the {W}x{H} image")
     off = np.arange(p)
-    flat = (ys[None, :] + np.repeat(off, p)[:, None]) * W + (xs[None, :] + np.tile(off, p)[:, None])
+    flat = (ys * W + xs)[None, :] + (np.repeat(off, p) * W + np.tile(off, p))[:, None]
     luma_p = buf[:d]
     luma_p[...] = luma.reshape(-1)[flat]
-    # Column sums of uint8 values are integers < 2**24, hence exact in float32 in any order: the
-    # same numbers the dense path gets from its box filters.
-    sums = luma_p.sum(axis=0, dtype=np.float64)
-    sq = (luma_p * luma_p).sum(axis=0, dtype=np.float64)
-    cs = None
-    if chroma is not None:
-        cs = chroma.reshape(2, -1)[:, flat].sum(axis=1, dtype=np.float64)
+    sums, sq = _exact_sums(luma_p)
+    cs = None if chroma_sums is None else np.stack([c[ys, xs] for c in chroma_sums])
     _fill_stats(buf, d, sums, sq, contrast_eps, cs, chroma_scale)
     return PatchSet(buf, p)
 
@@ -207,11 +223,11 @@ def grid_origin(shape_hw: tuple[int, int], patch_px: int, stride_px: int) -> tup
     return ((H - patch_px) % stride_px) // 2, ((W - patch_px) % stride_px) // 2
 
 
-def extract_grid(luma: np.ndarray, chroma: np.ndarray | None, patch_px: int, stride_px: int,
+def extract_grid(luma: np.ndarray, chroma_sums: np.ndarray | None, patch_px: int, stride_px: int,
                  contrast_eps: float, chroma_scale: float) -> tuple[PatchSet, tuple[int, int], tuple[int, int]]:
     """All patches whose top-left corners lie on a regular grid of step ``stride_px``.
 
-    ``luma``, ``chroma`` as returned by :func:`to_channels`.
+    ``luma`` from :func:`to_channels`, ``chroma_sums`` from :func:`chroma_patch_sums` (None: gray).
 
     Returns
     -------
@@ -227,7 +243,7 @@ def extract_grid(luma: np.ndarray, chroma: np.ndarray | None, patch_px: int, str
     s = int(stride_px)
     p = int(patch_px)
     d = p * p
-    buf = np.empty((d + (2 if chroma is None else 4), Hg, Wg), np.float32)
+    buf = np.empty((d + (2 if chroma_sums is None else 4), Hg, Wg), np.float32)
     # One row of the patch matrix per offset (dy, dx) inside the patch: a shifted, strided view of
     # the image.  Split into s×s polyphase planes first so every copy reads contiguous rows.
     phases = [[np.ascontiguousarray(luma[y0 + a::s, x0 + b::s]) for b in range(s)] for a in range(s)]
@@ -237,9 +253,8 @@ def extract_grid(luma: np.ndarray, chroma: np.ndarray | None, patch_px: int, str
             buf[dy * p + dx] = ph[dy // s: dy // s + Hg, dx // s: dx // s + Wg]
     buf = buf.reshape(buf.shape[0], -1)
     sl = (slice(y0, y0 + s * (Hg - 1) + 1, s), slice(x0, x0 + s * (Wg - 1) + 1, s))
-    cs = None
-    if chroma is not None:
-        cs = np.stack([patch_sums(chroma[c], p)[sl].reshape(-1) for c in (0, 1)])
-    _fill_stats(buf, d, patch_sums(luma, p)[sl].reshape(-1), patch_sums(luma, p, square=True)[sl].reshape(-1),
-                contrast_eps, cs, chroma_scale)
+    cs = None if chroma_sums is None else np.stack([c[sl].reshape(-1) for c in chroma_sums])
+    luma_p = buf[:d]
+    # exact integer column sums, the same numbers extract_patches computes (see there)
+    _fill_stats(buf, d, *_exact_sums(luma_p), contrast_eps, cs, chroma_scale)
     return PatchSet(buf, patch_px), (Hg, Wg), (y0, x0)

@@ -64,30 +64,34 @@ class _HeldOutMixin:
         self.heldout_nrmse_ = float("nan")
         self.n_heldout_ = 0
         self._y_lo, self._y_hi = np.inf, -np.inf
+        self._sse = 0.0
 
     def _error_scalars(self) -> dict:
         return {"err_i": self._err_i, "n_heldout": self.n_heldout_, "heldout_rmse": self.heldout_rmse_,
-                "heldout_nrmse": self.heldout_nrmse_, "y_lo": getattr(self, "_y_lo", None),
-                "y_hi": getattr(self, "_y_hi", None)}
+                "heldout_nrmse": self.heldout_nrmse_, "y_lo": self._y_lo, "y_hi": self._y_hi}
 
     def _restore_errors(self, arrays: dict, sc: dict):
         self._err_pred, self._err_true = arrays["err_pred"], arrays["err_true"]
         self._err_i, self.n_heldout_ = int(sc["err_i"]), int(sc["n_heldout"])
         self.heldout_rmse_, self.heldout_nrmse_ = float(sc["heldout_rmse"]), float(sc["heldout_nrmse"])
-        if sc.get("y_lo") is not None:
-            self._y_lo, self._y_hi = float(sc["y_lo"]), float(sc["y_hi"])
+        self._y_lo, self._y_hi = float(sc["y_lo"]), float(sc["y_hi"])
+        ok = np.isfinite(self._err_pred)
+        self._sse = float(np.sum((self._err_pred[ok] - self._err_true[ok]) ** 2))
 
     def _record(self, y_pred: float, y_true: float):
+        """One prequential error; running sums over a ring of the last ``error_window`` (O(1))."""
         i = self._err_i % self._err_pred.size
+        if self._err_i >= self._err_pred.size:
+            self._sse -= (self._err_pred[i] - self._err_true[i]) ** 2
         self._err_pred[i] = y_pred
         self._err_true[i] = y_true
+        self._sse += (y_pred - y_true) ** 2
         self._err_i += 1
         self.n_heldout_ += 1
-        self._y_lo = min(getattr(self, "_y_lo", np.inf), float(y_true))
-        self._y_hi = max(getattr(self, "_y_hi", -np.inf), float(y_true))
-        ok = np.isfinite(self._err_pred)
-        e = self._err_pred[ok] - self._err_true[ok]
-        self.heldout_rmse_ = float(np.sqrt(np.mean(e * e)))
+        self._y_lo = min(self._y_lo, float(y_true))
+        self._y_hi = max(self._y_hi, float(y_true))
+        n = min(self._err_i, self._err_pred.size)
+        self.heldout_rmse_ = float(np.sqrt(max(self._sse, 0.0) / n))
         rng_y = self._y_hi - self._y_lo
         self.heldout_nrmse_ = self.heldout_rmse_ / rng_y if rng_y > 0 else float("nan")
 
@@ -233,11 +237,10 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             return
         xm = self._Sx / n
         ym = self._Sy / n
-        A = self._Sxx - n * np.outer(xm, xm)      # centred Gram matrix
-        b = self._Sxy - n * xm * ym
-        yy = self._Syy - n * ym * ym
-        A = 0.5 * (A + A.T)
+        A = self._Sxx - n * np.outer(xm, xm)      # centred Gram matrix (symmetric by construction)
+        b = self._Sxy - (n * ym) * xm
         if self.alpha == "gcv" and n > 2 and select:
+            yy = self._Syy - n * ym * ym
             evals, V = np.linalg.eigh(A)
             evals = np.maximum(evals, 0.0)
             c = V.T @ b
@@ -250,7 +253,8 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             self.alpha_ = float(_GCV_ALPHAS[j])
             beta = V @ B[j]
         else:
-            beta = np.linalg.solve(A + max(self.alpha_, 1e-12) * np.eye(A.shape[0]), b)
+            A.flat[:: A.shape[0] + 1] += max(self.alpha_, 1e-12)
+            beta = np.linalg.solve(A, b)
         self.coef_ = beta
         self.intercept_ = float(ym - xm @ beta)
 

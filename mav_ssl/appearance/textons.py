@@ -110,8 +110,9 @@ class TextonGrid:
         """Full-resolution pixel coordinates (row, column) of the grid patches' centres: (Hg,), (Wg,)."""
         Hg, Wg = self.labels.shape
         c = (self.patch_px - 1) / 2.0
-        return (self.scale * (self.origin_yx_px[0] + self.stride_px * np.arange(Hg) + c),
-                self.scale * (self.origin_yx_px[1] + self.stride_px * np.arange(Wg) + c))
+        off = (self.scale - 1) / 2.0   # a level pixel is the mean of a scale x scale block
+        return (self.scale * (self.origin_yx_px[0] + self.stride_px * np.arange(Hg) + c) + off,
+                self.scale * (self.origin_yx_px[1] + self.stride_px * np.arange(Wg) + c) + off)
 
 
 class TextonDictionary(BaseEstimator):
@@ -161,8 +162,8 @@ class TextonDictionary(BaseEstimator):
         patches the dictionary learned from (``novelty_d2_``) matches no texton: it is *novel*.
         ``histogram_patches(..., novelty=True)`` counts such patches in an extra bin.
     pyramid_level : int, default 0
-        Patches come from this level of the image's Gaussian pyramid: 1 = the half-resolution
-        image, where a 6 × 6 patch spans 12 × 12 px of the frame.  Windows (``window_px``) and
+        Patches come from this level of the image pyramid (2 × 2 block means): 1 = the
+        half-resolution image, where a 6 × 6 patch spans 12 × 12 px of the frame.  Windows (``window_px``) and
         all pixel coordinates in results stay in full-resolution pixels.
     rng : int, numpy Generator or None
         Seeds initialisation and patch sampling.
@@ -223,8 +224,12 @@ class TextonDictionary(BaseEstimator):
         """Full-resolution pixels per pixel of the pyramid level the patches come from."""
         return 1 << int(self.pyramid_level)
 
-    def _channels(self, image):
-        return _p.to_channels(image, self.color, int(self.pyramid_level))
+    def channels(self, image):
+        """``(luma, chroma_sums)`` of ``image`` at the dictionary's pyramid level and colour mode
+        (:func:`~mav_ssl.appearance.patches.to_channels`, :func:`~.patches.chroma_patch_sums`):
+        compute once per frame and pass to :meth:`sample_channels` / :meth:`extract`."""
+        luma, chroma = _p.to_channels(image, self.color, int(self.pyramid_level))
+        return luma, _p.chroma_patch_sums(chroma, int(self.patch_px))
 
     def _level_window(self, window_px):
         if window_px is None:
@@ -351,13 +356,25 @@ class TextonDictionary(BaseEstimator):
     # ------------------------------------------------------------------ learning
     def sample(self, image: np.ndarray, n_patches: int | None = None, window_px="default") -> _p.PatchSet:
         """``n_patches`` (default ``self.n_patches``) random patches from a centred window of ``image``
-        (``window_px``: (w, h), None = whole image, default ``self.window_px``)."""
+        (``window_px``: (w, h) full-resolution px, None = whole image, default ``self.window_px``)."""
+        return self.sample_channels(self.channels(image), n_patches, window_px)
+
+    def sample_channels(self, channels, n_patches: int | None = None, window_px="default") -> _p.PatchSet:
+        """As :meth:`sample`, from planes computed by :meth:`channels`."""
+        return self.extract(channels, *self.random_positions(channels, n_patches, window_px))
+
+    def random_positions(self, channels, n_patches: int | None = None, window_px="default"):
+        """Random top-left corners ``(ys, xs)`` (pixels of the pyramid level) of ``n_patches`` patches
+        inside the centred window ``window_px`` (full-resolution px; None = whole image)."""
         self._validate()
-        rng = self._ensure_rng()
-        luma, chroma = self._channels(image)
-        win = _p.central_window(luma.shape, self._level_window(self.window_px if window_px == "default" else window_px))
-        ys, xs = _p.sample_positions(win, self.patch_px, int(n_patches or self.n_patches), rng)
-        return _p.extract_patches(luma, chroma, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale)
+        win = _p.central_window(channels[0].shape,
+                                self._level_window(self.window_px if window_px == "default" else window_px))
+        return _p.sample_positions(win, self.patch_px, int(n_patches or self.n_patches), self._ensure_rng())
+
+    def extract(self, channels, ys, xs) -> _p.PatchSet:
+        """The patches with top-left corners ``(ys, xs)`` (pixels of the pyramid level)."""
+        luma, chroma_sums = channels
+        return _p.extract_patches(luma, chroma_sums, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale)
 
     def partial_fit(self, image, y=None):
         """One online update from ``n_patches`` random patches of ``image`` (no-op once frozen)."""
@@ -518,8 +535,8 @@ class TextonDictionary(BaseEstimator):
         """Nearest texton of every patch on a grid of step ``stride_px`` (pixels of the pyramid
         level) over the whole image."""
         self._check_fitted()
-        luma, chroma = self._channels(image)
-        ps, (Hg, Wg), origin = _p.extract_grid(luma, chroma, self.patch_px, int(stride_px),
+        luma, chroma_sums = self.channels(image)
+        ps, (Hg, Wg), origin = _p.extract_grid(luma, chroma_sums, self.patch_px, int(stride_px),
                                                self.contrast_eps, self.chroma_scale)
         return TextonGrid(self.label_patches(ps).reshape(Hg, Wg), int(stride_px), int(self.patch_px),
                           origin, luma.shape, self.scale)

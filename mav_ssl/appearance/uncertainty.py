@@ -9,20 +9,27 @@ Ho et al. 2015 §IV: two classes split at a roughness threshold ε̂_th — clas
 ``kind="multinomial"``: the histogram is treated as ``n_patches`` independent texton draws
 (``counts = q · n_patches``), per-class texton probabilities with Laplace/Lidstone smoothing
 ``alpha`` — the generative model the texton distribution itself assumes.
-``kind="gaussian"``: one Gaussian per histogram bin and class (what prtools' naivebc does with
-normal densities), merged online (Chan et al.) with ``var_smoothing`` added to the variances.
+``kind="gaussian"``: one Gaussian per histogram bin and class, merged online (Chan et al.) with
+``var_smoothing`` added to the variances (scikit-learn's GaussianNB).
+``kind="binned"``: per feature and class a histogram density of ``n_bins`` equal-width bins between
+the extremes of the first fit, Laplace-smoothed — what the paper's prtools ``naivebc`` does.
 
 The implementation is our own (a few lines, exact save/load); tests check it against
 scikit-learn's MultinomialNB / GaussianNB.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 
 from ._io import load_npz, save_npz
 
-__all__ = ["TextonNaiveBayes", "entropy_bits", "otsu_threshold", "discounted_posterior"]
+__all__ = ["TextonNaiveBayes", "entropy_bits", "binary_entropy_bits", "otsu_threshold", "discounted_posterior"]
+
+_LOG_HALF = np.full(2, np.log(0.5))
+KINDS = ("multinomial", "gaussian", "binned")
 
 
 def entropy_bits(proba: np.ndarray) -> np.ndarray:
@@ -33,6 +40,14 @@ def entropy_bits(proba: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(P > 0, P * np.log2(np.where(P > 0, P, 1.0)), 0.0)
     return -t.sum(axis=1)
+
+
+def binary_entropy_bits(p: float) -> float:
+    """Entropy in bits of a two-class posterior (p, 1 - p) — the per-frame case, in scalar math."""
+    p = float(p)
+    if p <= 0.0 or p >= 1.0:
+        return 0.0
+    return -(p * math.log2(p) + (1.0 - p) * math.log2(1.0 - p))
 
 
 def otsu_threshold(values: np.ndarray, n_bins: int = 256, log: bool = False, weights=None) -> float:
@@ -92,7 +107,7 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
 
     Parameters
     ----------
-    kind : {"multinomial", "gaussian"}, default "multinomial"
+    kind : {"multinomial", "gaussian", "binned"}, default "multinomial"
     n_patches : float, default 100
         Multinomial: patches a histogram stands for (``counts = q · n_patches``).
     alpha : float, default 1.0
@@ -103,6 +118,8 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
     fit_prior : bool, default False
         Learn the class prior from the label counts; False = equal priors, which is how the paper
         scores its classifier ("without considering the class prior").
+    n_bins : int, default 10
+        Binned: bins per feature.
 
     Attributes
     ----------
@@ -110,22 +127,28 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
     feature_count_ : (2, m) (multinomial)      theta_, var_ : (2, m) (gaussian)
     """
 
-    def __init__(self, kind="multinomial", n_patches=100, alpha=1.0, var_smoothing=1e-9, fit_prior=False):
+    def __init__(self, kind="multinomial", n_patches=100, alpha=1.0, var_smoothing=1e-9, fit_prior=False,
+                 n_bins=10):
         self.kind = kind
         self.n_patches = n_patches
         self.alpha = alpha
         self.var_smoothing = var_smoothing
         self.fit_prior = fit_prior
+        self.n_bins = n_bins
 
     def _init(self, m):
-        if self.kind not in ("multinomial", "gaussian"):
-            raise ValueError(f"kind must be 'multinomial' or 'gaussian', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {self.kind!r}")
         self.classes_ = np.array([0, 1])
         self.n_features_in_ = m
         self.class_count_ = np.zeros(2)
         self.feature_count_ = np.zeros((2, m))
         self.theta_ = np.zeros((2, m))
         self.var_ = np.zeros((2, m))
+        self._gauss_cache_n = None
+        self.bin_lo_ = None                      # binned: per-feature bin range, fixed at the first fit
+        self.bin_width_ = None
+        self.bin_count_ = np.zeros((2, m, int(self.n_bins)))
 
     def _check_X(self, X):
         X = np.asarray(X, dtype=np.float64)
@@ -151,6 +174,28 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
             raise ValueError(f"y must hold one label in {{0, 1}} per sample, got {np.unique(y)} for {X.shape[0]} samples")
         if not hasattr(self, "class_count_"):
             self._init(X.shape[1])
+        self._gauss_cache_n = None
+        if self.kind == "binned":
+            if self.bin_lo_ is None:   # prtools' naivebc: equal-width bins between the data's extremes
+                lo, hi = X.min(axis=0), X.max(axis=0)
+                self.bin_lo_ = lo
+                self.bin_width_ = np.maximum(hi - lo, 1e-12) / int(self.n_bins)
+            b = self._bins(X)
+            m = X.shape[1]
+            for c in (0, 1):
+                bc = b[y == c]
+                if bc.size:
+                    np.add.at(self.bin_count_[c], (np.broadcast_to(np.arange(m), bc.shape), bc), 1.0)
+        if X.shape[0] == 1:   # the per-frame case: Welford's update of one class
+            c = int(y[0])
+            x = X[0]
+            self.feature_count_[c] += x * float(self.n_patches)
+            n = self.class_count_[c] + 1.0
+            delta = x - self.theta_[c]
+            self.theta_[c] += delta / n
+            self.var_[c] += (delta * (x - self.theta_[c]) - self.var_[c]) / n
+            self.class_count_[c] = n
+            return self
         for c in (0, 1):
             Xc = X[y == c]
             n_new = Xc.shape[0]
@@ -169,28 +214,41 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
             self.class_count_[c] = n
         return self
 
+    def _bins(self, X):
+        return np.clip(((X - self.bin_lo_) / self.bin_width_).astype(np.int64), 0, int(self.n_bins) - 1)
+
     def _joint_log_likelihood(self, X):
         if not hasattr(self, "class_count_") or np.any(self.class_count_ == 0):
             raise ValueError("TextonNaiveBayes needs samples of both classes before it can predict")
         X = self._check_X(X)
-        if self.fit_prior:
-            log_prior = np.log(self.class_count_ / self.class_count_.sum())
-        else:
-            log_prior = np.full(2, np.log(0.5))
+        log_prior = np.log(self.class_count_ / self.class_count_.sum()) if self.fit_prior else _LOG_HALF
+        if self.kind == "binned":
+            p = (self.bin_count_ + float(self.alpha)) / (self.class_count_[:, None, None]
+                                                         + float(self.alpha) * int(self.n_bins))
+            logp = np.log(p)                                       # (2, m, n_bins)
+            b = self._bins(X)                                      # (n, m)
+            m = X.shape[1]
+            return logp[:, np.arange(m)[None, :], b].sum(axis=2).T + log_prior
         if self.kind == "multinomial":
             fc = self.feature_count_ + float(self.alpha)
             log_theta = np.log(fc) - np.log(fc.sum(axis=1, keepdims=True))
             return (X * float(self.n_patches)) @ log_theta.T + log_prior
-        # as scikit-learn: var_smoothing times the largest per-bin variance of all data (pooled
-        # from the class moments, so it stays exact online)
-        n = self.class_count_[:, None]
-        mu = (n * self.theta_).sum(0) / n.sum()
-        total_var = (n * (self.var_ + self.theta_ ** 2)).sum(0) / n.sum() - mu ** 2
-        eps = max(float(self.var_smoothing) * float(total_var.max()), 1e-300)
-        var = self.var_ + eps
-        jll = -0.5 * np.sum(np.log(2 * np.pi * var), axis=1)[None, :] \
-            - 0.5 * ((X[:, None, :] - self.theta_[None]) ** 2 / var[None]).sum(axis=2)
-        return jll + log_prior
+        if getattr(self, "_gauss_cache_n", None) != self.class_count_.sum():
+            # as scikit-learn: var_smoothing times the largest per-bin variance of all data (pooled
+            # from the class moments, so it stays exact online); cached until the next update
+            n = self.class_count_[:, None]
+            mu = (n * self.theta_).sum(0) / n.sum()
+            total_var = (n * (self.var_ + self.theta_ ** 2)).sum(0) / n.sum() - mu ** 2
+            var = self.var_ + max(float(self.var_smoothing) * float(total_var.max()), 1e-300)
+            self._gauss_inv_var = 1.0 / var
+            self._gauss_const = -0.5 * np.sum(np.log(2 * np.pi * var), axis=1)
+            self._gauss_cache_n = self.class_count_.sum()
+        if X.shape[0] == 1:   # the per-frame case
+            d = X[0] - self.theta_
+            return (self._gauss_const - 0.5 * (d * d * self._gauss_inv_var).sum(axis=1) + log_prior)[None, :]
+        d2 = (X * X) @ self._gauss_inv_var.T - 2.0 * X @ (self.theta_ * self._gauss_inv_var).T \
+            + (self.theta_ ** 2 * self._gauss_inv_var).sum(axis=1)[None, :]
+        return self._gauss_const[None, :] - 0.5 * d2 + log_prior
 
     def predict_proba(self, X) -> np.ndarray:
         """Posterior (n, 2): column 1 is p(obstacle | q)."""
@@ -209,7 +267,8 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
     def save(self, path):
         return save_npz(path, "TextonNaiveBayes", self.get_params(),
                         {"class_count": self.class_count_, "feature_count": self.feature_count_,
-                         "theta": self.theta_, "var": self.var_}, {})
+                         "theta": self.theta_, "var": self.var_, "bin_count": self.bin_count_,
+                         "bin_lo": self.bin_lo_, "bin_width": self.bin_width_}, {})
 
     @classmethod
     def load(cls, path) -> "TextonNaiveBayes":
@@ -218,4 +277,6 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
         self._init(a["theta"].shape[1])
         self.class_count_, self.feature_count_ = a["class_count"], a["feature_count"]
         self.theta_, self.var_ = a["theta"], a["var"]
+        self.bin_count_ = a["bin_count"]
+        self.bin_lo_, self.bin_width_ = a.get("bin_lo"), a.get("bin_width")
         return self

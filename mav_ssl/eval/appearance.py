@@ -7,12 +7,19 @@ The vehicle learns in environment E1 (scenario ``obstacle_field``) while flying 
 thresholds and the Naive Bayes from the frames whose flow is trustworthy.  The learner never sees
 ground truth; only this scorer reads it.  Then, with learning off, it is tested on:
 
-* **held-out E1 flights** — other passes (other headings, offsets, seeds) over a random third of
-  the obstacles and over clear ground.  ``nrmse_test`` = RMSE(ε̂ − ε*) / range(ε*) over the frames
-  whose flow passes the training gate, ε̂ from the whole image (the field of view ε* is measured
-  over) — the paper's measure.  ``nb_error_e1``: error of the Naive Bayes class against the class
-  of ε̂ (ε̂ > ε̂_th), the paper's definition (it labels by ε̂); ``nb_error_e1_flow`` against the
-  class of ε* instead.  ``entropy_mean_e1``: mean entropy (bits) of the (discounted) posterior.
+* **held-out E1 flights** — new passes (other headings, offsets, seeds) over every obstacle and
+  over clear ground.  ``nrmse_test`` = RMSE(ε̂ − ε*) / range(ε*) over the frames whose flow passes
+  the training gate, ε̂ from the whole image (the field of view ε* is measured over) — the paper's
+  measure.  ``nb_error_e1``: error of the Naive Bayes class against the class of ε̂ (ε̂ > ε̂_th),
+  the paper's definition (it labels by ε̂); ``nb_error_e1_flow`` against the class of ε* instead.
+  ``entropy_mean_e1``: mean entropy (bits) of the (discounted) posterior.  For scale,
+  ``nrmse_test_cover_oracle`` / ``nrmse_test_geometry_oracle`` are the same measure for a least-
+  squares fit of ε* *on this test set itself* from the true obstacle cover (and the true
+  parallax-weighted cover): how much of ε* any frame-level predictor can explain.
+* **the paper's protocol** — a random ``HOLDOUT_FRACTION`` of the learning frames withheld from the
+  learners (the paper splits its frames 80/20 at random): ``nrmse_test_random_frames``,
+  ``nb_error_e1_random_frames``.  Neighbouring frames are near-duplicates, so this is optimistic;
+  it is reported to compare with the paper, the held-out passes are the real test.
 * **hover frames** (``HOVER_S`` s at each of 14 obstacles and 14 clear spots, no lateral motion, so
   flow says nothing): ``hover_auc`` = ROC AUC of ε̂ of the central 160 × 120 window for "obstacles
   cover more than ``COVER_MIN`` of that window" (renderer truth); ``hover_auc_flow`` is the same
@@ -42,6 +49,8 @@ FPS = 30.0
 PASS_S = 2.0              # one survey pass
 HOVER_S = 0.5
 MAP_EVERY = 3
+TEST_PASS_S = 1.5
+HOLDOUT_FRACTION = 0.2    # the paper's protocol: a random 20 % of the learning frames never trained on
 CLEAR_SPOTS_E1 = ((-32, 0), (-16, 0), (0, 0), (16, 16), (32, -16), (0, 8), (-20, -24), (10, 24),
                   (-5, -8), (25, 8), (30, -24), (-28, 8), (5, -24), (12, -8))   # empty cells / clear lines
 CLEAR_SPOTS_E2 = ((-16, -16), (32, 16), (0, 0))                               # incl. the flat grass patches
@@ -55,6 +64,8 @@ class SimFrame:
     fit: object                  # FlowFit of the pair (previous, this) or None
     obstacle_mask: np.ndarray    # (H, W) bool, renderer truth
     cover: float                 # obstacle fraction of the central window (truth)
+    full_cover: float = 0.0      # obstacle fraction of the whole view (truth)
+    parallax: float = 0.0        # mean over pixels of h / (H_cam - h): the relative flow excess (truth)
 
 
 def _central(mask: np.ndarray, wh=CENTRAL_WH) -> np.ndarray:
@@ -79,7 +90,10 @@ def simulate(renderer, flight, camera: CameraModel, rng):
             if flow.valid:
                 fit = fit_planar_flow(flow.points0_px, flow.flow_px, camera, flow.dt_s, rng=rng)
         mask = r.obstacle_id >= 0
-        yield SimFrame(r.image, fit, mask, float(_central(mask).mean()))
+        h = np.nan_to_num(r.height_above_ground_m, nan=0.0)
+        h_cam = float(flight.height_above_ground_m[i])
+        par = float(np.mean(np.clip(h, 0.0, 0.95 * h_cam) / (h_cam - np.clip(h, 0.0, 0.95 * h_cam))))
+        yield SimFrame(r.image, fit, mask, float(_central(mask).mean()), float(mask.mean()), par)
 
 
 def survey_passes(targets_ne, rng, *, height_m=HEIGHT_M, speed_m_s=SPEED_M_S, duration_s=PASS_S, fps=FPS):
@@ -130,6 +144,7 @@ class _Scores:
         self.nb_cls, self.pred_cls, self.flow_cls = [], [], []
         self.entropy, self.entropy_nb, self.familiar = [], [], []
         self.central_hat, self.cover, self.flow_valid_eps = [], [], []
+        self.full_cover, self.parallax = [], []
 
     def add(self, S, frame: SimFrame):
         from ..appearance.online import training_gate
@@ -148,6 +163,8 @@ class _Scores:
         self.familiar.append(full.familiar_fraction)
         self.central_hat.append(central.roughness)
         self.cover.append(frame.cover)
+        self.full_cover.append(frame.full_cover)
+        self.parallax.append(frame.parallax)
         fit = frame.fit
         self.flow_valid_eps.append(float(fit.roughness_px) if fit is not None and fit.valid else np.nan)
 
@@ -164,6 +181,16 @@ class _Scores:
             out["nrmse"] = float(np.sqrt(np.mean(err ** 2)) / rng_y) if rng_y > 0 else None
             out["rmse_px"] = float(np.sqrt(np.mean(err ** 2)))
             out["eps_star_range_px"] = [float(a["eps_star"][g].min()), float(a["eps_star"][g].max())]
+            # How predictable is ε* at all?  Least squares of ε* on the true geometry of each frame
+            # (obstacle cover and parallax-weighted cover), fitted on this very set: a lower bound
+            # for any frame-level predictor that knows no more than the geometry.
+            Z = np.c_[a["full_cover"][g], a["parallax"][g], np.ones(int(g.sum()))]
+            w, *_ = np.linalg.lstsq(Z, a["eps_star"][g], rcond=None)
+            res = Z @ w - a["eps_star"][g]
+            out["nrmse_geometry_oracle"] = float(np.sqrt(np.mean(res ** 2)) / rng_y) if rng_y > 0 else None
+            Z1 = Z[:, [0, 2]]
+            w1, *_ = np.linalg.lstsq(Z1, a["eps_star"][g], rcond=None)
+            out["nrmse_cover_oracle"] = float(np.sqrt(np.mean((Z1 @ w1 - a["eps_star"][g]) ** 2)) / rng_y) if rng_y > 0 else None
             fc = a["flow_cls"][g]
             nb = a["nb_cls"][g]
             ok = np.isfinite(nb)
@@ -190,7 +217,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> dict:
-    from ..appearance.online import AppearanceSSL
+    from ..appearance.online import AppearanceSSL, training_gate
     from ..appearance.regression import make_regressor
     from ..appearance.textons import TextonDictionary
     from ..sim.render import Renderer
@@ -207,7 +234,7 @@ def run(args) -> dict:
 
     # --- flight plans (all seeded) ----------------------------------------------------------------
     learn_targets = [ob1[i] for i in rng.permutation(len(ob1))[: 12 if quick else len(ob1)]] + list(CLEAR_SPOTS_E1[:3 if quick else 5])
-    test_idx = rng.choice(len(ob1), 4 if quick else 12, replace=False)
+    test_idx = rng.permutation(len(ob1))[: 6 if quick else len(ob1)]
     test_targets = [ob1[i] for i in test_idx] + list(CLEAR_SPOTS_E1[5:6 if quick else 8])
     hover_idx = rng.choice(len(ob1), 4 if quick else 14, replace=False)
     hover_spots = [ob1[i] for i in hover_idx] + list(CLEAR_SPOTS_E1[: 4 if quick else 14])
@@ -215,7 +242,7 @@ def run(args) -> dict:
     e2_targets = [ob2[i] for i in e2_idx] + list(CLEAR_SPOTS_E2[: 1 if quick else 3])
     plans = {
         "learn": survey_passes(learn_targets, rng),
-        "test": survey_passes(test_targets, rng),
+        "test": survey_passes(test_targets, rng, duration_s=TEST_PASS_S),
         "hover": hover_flights(hover_spots, rng),
         "e2": survey_passes(e2_targets, rng),
     }
@@ -234,7 +261,17 @@ def run(args) -> dict:
     n_learn = n_trained = 0
     frozen_at = None
     appearance_ms = []
+    hold_rng = np.random.default_rng(args.seed + 5)
+    held = []          # (patches of the whole view, ε*) of the withheld frames
     for fr in frames("learn", r1):
+        gate = training_gate(fr.fit, S.target, S.min_flow_px, S.min_inliers)
+        if gate.ok and hold_rng.random() < HOLDOUT_FRACTION:
+            # withheld from the learners (the dictionary may still see its patches, unlabelled)
+            if hasattr(D, "textons_"):
+                held.append((D.sample(fr.image, window_px=None), gate.target))
+            S.update(fr.image, None)
+            n_learn += 1
+            continue
         t0 = time.perf_counter()
         est = S.update(fr.image, fr.fit)
         appearance_ms.append((time.perf_counter() - t0) * 1e3)
@@ -248,6 +285,13 @@ def run(args) -> dict:
     S.learning_ = False
     info(f"learned on {n_trained}/{n_learn} frames; dictionary frozen at frame {frozen_at} "
          f"({D.freeze_reason_}), version {D.version_}; eps_th={S.threshold_:.3f}")
+
+    # --- the paper's protocol: random held-out frames of the learning flights ----------------------
+    Hh = np.stack([D.histogram_patches(p) for p, _ in held])
+    yh = np.array([y for _, y in held])
+    eh = S.regressor.predict(Hh)
+    nrmse_random = float(np.sqrt(np.mean((eh - yh) ** 2)) / np.ptp(yh)) if np.ptp(yh) > 0 else None
+    nb_random = float(np.mean((S.classifier.predict_proba(Hh)[:, 1] > 0.5) != (eh > S.threshold_)))
 
     # --- tests ------------------------------------------------------------------------------------
     inter = union = 0
@@ -282,6 +326,10 @@ def run(args) -> dict:
         "familiar_fraction_e1": test["familiar_fraction_mean"],
         "familiar_fraction_e2": e2s["familiar_fraction_mean"],
         "nrmse_e2": e2s.get("nrmse"),
+        "nrmse_test_random_frames": nrmse_random,
+        "nb_error_e1_random_frames": nb_random,
+        "nrmse_test_cover_oracle": test.get("nrmse_cover_oracle"),
+        "nrmse_test_geometry_oracle": test.get("nrmse_geometry_oracle"),
         "rmse_test_px": test.get("rmse_px"),
         "eps_star_range_test_px": test.get("eps_star_range_px"),
         "threshold_px": S.threshold_,
@@ -290,7 +338,8 @@ def run(args) -> dict:
         "dictionary": {"method": D.method, "color": D.color, "n_textons": D.n_textons, "patch_px": D.patch_px,
                        "pyramid_level": D.pyramid_level, "frozen": bool(D.frozen_), "freeze_reason": D.freeze_reason_,
                        "frozen_at_frame": frozen_at, "version": D.version_, "patches_seen": D.n_patches_seen_},
-        "frames": {"learn": n_learn, "trained": n_trained, "test": test["frames"], "test_gated": test["gated_frames"],
+        "frames": {"learn": n_learn, "trained": n_trained, "held_out_random": len(held), "test": test["frames"],
+                   "test_gated": test["gated_frames"],
                    "hover": hover["frames"], "hover_positive": int(hover_lab.sum()), "e2": e2s["frames"]},
         "appearance_update_ms_median": float(np.median(appearance_ms)),
         "setup": {"height_m": HEIGHT_M, "speed_m_s": SPEED_M_S, "fps": FPS, "target": S.target,
