@@ -25,8 +25,10 @@ Convergence and freezing
 Every ``check_patches`` patches the dictionary measures ``change_``: the fraction of a reservoir
 of recently seen patches whose nearest texton differs from the one the previous check's
 dictionary gave.  That is what matters downstream (a histogram changes only when labels do).
-Once ``n_patches_seen_ >= min_patches`` and ``change_ <= tol`` the dictionary freezes
-(``frozen_``), or at ``max_patches`` regardless (``freeze_reason_`` says which).  ``version_``
+Once ``n_patches_seen_ >= min_patches`` and ``change_ <= tol`` at ``patience`` consecutive checks
+the dictionary freezes (``frozen_``), or at ``max_patches`` regardless (``freeze_reason_`` says
+which).  At each check it also measures ``novelty_d2_``, the distance beyond which a patch matches
+no texton (the uncertainty uses the fraction of such patches).  ``version_``
 counts the updates that changed the textons: a histogram computed under another version is stale.
 ``AppearanceSSL`` handles that by recomputing its stored training histograms from the raw patches
 it keeps and refitting the learners (see ``mav_ssl.appearance.online``).
@@ -36,7 +38,9 @@ Nearest texton, vectorised
 With the feature ``x = (p - μ)/s``, ``‖x - c‖² = ‖x‖² - 2 x·c + ‖c‖²`` and ``‖x‖²`` does not depend
 on c, so the nearest texton maximises ``x·c - ‖c‖²/2``; multiplying by ``s > 0``:
 ``p·c_Y - μ Σc_Y - s ‖c‖²/2 (+ s·uv·c_UV)`` — one (K × (d+2)) @ ((d+2) × n) product with the patch
-matrix of :class:`~mav_ssl.appearance.patches.PatchSet`, no per-patch division.
+matrix of :class:`~mav_ssl.appearance.patches.PatchSet`, no per-patch division; the arg-max over
+the K rows is one integer reduction (``_argmax_positive_packed``).  The random patches of a frame
+and the dense grid of the map build identical patch columns, so both label a patch identically.
 """
 from __future__ import annotations
 
