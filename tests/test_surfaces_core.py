@@ -240,20 +240,126 @@ def test_region_graph_edges_and_boundaries_against_a_known_layout():
         assert np.all(flat[px[:, 0]] == a) and np.all(flat[px[:, 1]] == b)
 
 
-def test_segment_follows_a_sharp_edge_and_refinement_restores_it():
+@pytest.mark.parametrize("downsample, col", [(2, 81), (3, 80), (3, 82), (3, 160)])
+def test_segment_follows_a_sharp_edge_and_refinement_restores_it(downsample, col):
     rng = np.random.default_rng(11)
-    img = np.full((120, 160, 3), 60, np.uint8)
-    img[:, 81:] = 190  # the edge falls between columns 80 and 81: odd, not on the 2x grid
+    img = np.full((120, 200, 3), 60, np.uint8)
+    img[:, col:] = 190  # the edge falls between columns col-1 and col: off the downsampling grid
     img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
-    sp = segment(img, scale=100, min_size_px=40, downsample=2)
+    sp = segment(img, scale=100, min_size_px=40, downsample=downsample)
     lab = sp.labels
     # no region straddles the edge
-    left = np.unique(lab[:, :81])
-    right = np.unique(lab[:, 81:])
+    left = np.unique(lab[:, :col])
+    right = np.unique(lab[:, col:])
     assert not set(left.tolist()) & set(right.tolist())
-    assert sp.sizes.sum() == 120 * 160 and sp.n == len(np.unique(lab))
+    assert sp.sizes.sum() == 120 * 200 and sp.n == len(np.unique(lab))
     # refinement on its own: a label edge shifted by one pixel is pulled back onto the colour edge
-    shifted = np.zeros((120, 160), int)
-    shifted[:, 80:] = 1
+    shifted = np.zeros((120, 200), int)
+    shifted[:, col - 1:] = 1
     fixed = refine_boundaries(shifted, img)
-    assert np.all(fixed[:, :81] == 0) and np.all(fixed[:, 81:] == 1)
+    assert np.all(fixed[:, :col] == 0) and np.all(fixed[:, col:] == 1)
+
+
+# -- features ---------------------------------------------------------------------------------
+def test_gabor_bank_equals_direct_2d_complex_filters():
+    """The shared separable passes give the same magnitudes as the 2-D complex kernel
+    env(x) env(y) exp(i (kx x + ky y)) applied directly (full-resolution wavelengths, any angle)."""
+    import cv2
+
+    from mav_ssl.surfaces.features import GaborBank
+
+    rng = np.random.default_rng(12)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (60, 70)).astype(np.float32), (0, 0), 0.7)
+    bank = GaborBank(wavelengths_px=(2.5, 4.0), orientations_deg=(0.0, 30.0, 45.0, 90.0, 135.0, -45.0), half_res_from_px=99.0)
+    got = bank.magnitudes(img)
+    k = 0
+    for lam in bank.wavelengths_px:
+        for th in bank.orientations_deg:
+            cx, sx, cy, sy, env = bank.kernels_1d(lam, th)
+            r = (len(env) - 1) // 2
+            x = np.arange(-r, r + 1)
+            kx, ky = 2 * np.pi * np.cos(np.radians(th)) / lam, 2 * np.pi * np.sin(np.radians(th)) / lam
+            K = env[None, :] * env[:, None] * np.exp(1j * (kx * x[None, :] + ky * x[:, None]))  # rows y, cols x
+            re = cv2.filter2D(img, cv2.CV_64F, K.real, borderType=cv2.BORDER_REFLECT101)
+            im = cv2.filter2D(img, cv2.CV_64F, K.imag, borderType=cv2.BORDER_REFLECT101)
+            np.testing.assert_allclose(got[..., k], np.hypot(re, im), atol=2e-3 * img.max())
+            k += 1
+    assert k == got.shape[2] == bank.n_filters
+
+
+def _naive_dfusion(G, labels, R, reg, max_per_label, min_count):
+    """D-Fusion as the docs state it, one pair at a time with scalar Kelly distances."""
+    pool = []  # [count, mean, cov, label, alive]
+    for g in np.argsort(-G.count, kind="stable"):
+        cand = [k for k, q in enumerate(pool) if q[4] and q[3] == labels[g]]
+        r = [kelly_distance(G.mean[g], G.cov[g], pool[k][1], pool[k][2], reg=reg) for k in cand]
+        if cand and min(r) <= R:
+            k = cand[int(np.argmin(r))]
+            pool[k][:3] = merge(pool[k][0], pool[k][1], pool[k][2], G.count[g], G.mean[g], G.cov[g])
+            while True:
+                others = [o for o, q in enumerate(pool) if q[4] and q[3] == labels[g] and o != k]
+                r2 = [kelly_distance(pool[k][1], pool[k][2], pool[o][1], pool[o][2], reg=reg) for o in others]
+                if not others or min(r2) > R:
+                    break
+                o = others[int(np.argmin(r2))]
+                pool[k][:3] = merge(pool[k][0], pool[k][1], pool[k][2], pool[o][0], pool[o][1], pool[o][2])
+                pool[o][4] = False
+        else:
+            pool.append([G.count[g], G.mean[g], G.cov[g], labels[g], True])
+    live = [q for q in pool if q[4]]
+    keep = []
+    for lg in (GROUND, OBSTACLE):
+        idx = [i for i, q in enumerate(live) if q[3] == lg and q[0] >= min_count]
+        keep += sorted(idx, key=lambda i: -live[i][0])[:max_per_label]
+    return [live[i] for i in sorted(keep)]
+
+
+@pytest.mark.parametrize("R", [0.3, 1.0, 2.5])
+def test_dfusion_equals_a_naive_reference(R):
+    """Bounds, per-label buffers and compaction change nothing: same Gaussians, same order."""
+    rng = np.random.default_rng(13)
+    sets, labs = [], []
+    for c in range(6):  # clusters of overlapping regions, two labels, varied spreads and sizes
+        centre = rng.normal(size=4)
+        for _ in range(int(rng.integers(3, 9))):
+            n_px = int(rng.integers(20, 400))
+            X = centre + rng.uniform(0.05, 0.4) * rng.normal(size=(n_px, 4)) @ _spd(rng, 4)
+            sets.append(GaussianSet(np.array([n_px], float), X.mean(0)[None], np.cov(X.T, bias=True)[None]))
+            labs.append(GROUND if c % 2 else OBSTACLE)
+    G, lab = GaussianSet.concat(sets), np.array(labs)
+    ref = _naive_dfusion(G, lab, R, 1e-3, 5, 50)
+    wm = WorldModel(merge_radius=R, reg=1e-3, max_per_label=5, min_count=50).fit(G, lab)
+    assert wm.n_gaussians == len(ref)
+    np.testing.assert_array_equal(wm.label_, [q[3] for q in ref])
+    np.testing.assert_allclose(wm.count_, [q[0] for q in ref])
+    np.testing.assert_allclose(wm.mean_, np.array([q[1] for q in ref]), atol=1e-12)
+    np.testing.assert_allclose(wm.cov_, np.array([q[2] for q in ref]), atol=1e-12)
+    if R == 1.0:  # partial_fit in two chunks equals the reference run on the chunks in turn
+        h = G.n // 2
+        wm2 = WorldModel(merge_radius=R, reg=1e-3, max_per_label=50, min_count=0).fit(G.take(np.arange(h)), lab[:h])
+        first = _naive_dfusion(G.take(np.arange(h)), lab[:h], R, 1e-3, 50, 0)
+        np.testing.assert_allclose(wm2.mean_, np.array([q[1] for q in first]), atol=1e-12)
+        assert wm.pruned(2).n_gaussians == 4 and set(wm.pruned(2).count_) <= set(wm.count_)
+
+
+def test_region_gaussians_and_means_equal_per_region_numpy():
+    from mav_ssl.surfaces.features import region_gaussians, region_means
+
+    rng = np.random.default_rng(14)
+    feats = rng.normal(size=(20, 30, 5)).astype(np.float32)
+    labels = rng.integers(0, 7, (20, 30))
+    labels[labels == 3] = 2  # region 3 empty
+    mask = rng.random((20, 30)) > 0.3
+    cnt, mu, C = region_gaussians(feats, labels, 7, mask=mask)
+    cm, mm = region_means(feats, labels, 7)
+    for r in range(7):
+        X = feats[(labels == r) & mask].astype(np.float64)
+        assert cnt[r] == len(X)
+        if len(X):
+            np.testing.assert_allclose(mu[r], X.mean(0), atol=1e-12)
+            np.testing.assert_allclose(C[r], np.cov(X.T, bias=True), atol=1e-10)
+        Y = feats[labels == r].astype(np.float64)
+        assert cm[r] == len(Y)
+        if len(Y):
+            np.testing.assert_allclose(mm[r], Y.mean(0), atol=1e-5)
+    assert cnt[3] == 0 and np.all(C[3] == 0)

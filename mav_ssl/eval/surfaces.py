@@ -98,6 +98,45 @@ def _true_flow(res0, camera, R1, c1) -> np.ndarray:
     return (uv1.reshape(H, W, 2) - np.stack([u, v], -1)).astype(np.float32)
 
 
+def _draw_pose(scenario_name: str, split: str, k: int, rng, n: int = 25) -> dict:
+    """Frame-0 and frame-1 poses (true and as odometry/telemetry reports frame 1) of pair ``k`` of ``n``.
+
+    Landing field: the views are stratified, one per cell of a g×g grid over the split's half of
+    the field (g = ceil(sqrt(n))), so that the images cover its surfaces as a calibration set
+    should rather than by the luck of the draw.
+    """
+    if scenario_name == "corridor":
+        north = rng.uniform(1.0, 13.0) if split == "train" else rng.uniform(23.0, 35.0)
+        p0 = np.array([north, rng.uniform(-0.3, 0.3), -0.4])
+        yaw = np.radians(rng.uniform(-6, 6))
+        Rb0 = euler_to_R(np.radians(rng.uniform(-0.5, 0.5)), np.radians(rng.uniform(-0.5, 0.5)), yaw)
+        step = 0.08  # m forward between the frames
+        p1 = p0 + step * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        Rb1 = Rb0.copy()
+        # odometry: 1 % scale error; no knowledge of bumps
+        p1_odo = p0 + (p1 - p0) * (1.0 + rng.normal(0, 0.01))
+        Rb1_odo = Rb0
+        if k % 8 == 7:  # an unmodelled bump: 1.5° of pitch between the frames
+            Rb1 = Rb0 @ euler_to_R(0.0, np.radians(1.5), 0.0)
+        return dict(p0=p0, Rb0=Rb0, p1=p1, Rb1=Rb1, p1_odo=p1_odo, Rb1_odo=Rb1_odo, dt=0.1, h=None)
+    g = int(np.ceil(np.sqrt(max(n, 1))))
+    i_n, i_e = divmod(k % (g * g), g)
+    n0, n1 = (-21.0, -4.0) if split == "train" else (4.0, 21.0)
+    north = n0 + (n1 - n0) * (i_n + rng.uniform()) / g
+    east = -10.0 + 20.0 * (i_e + rng.uniform()) / g
+    h = rng.uniform(3.0, 8.0)
+    p0 = np.array([north, east, -h])
+    Rb0 = euler_to_R(np.radians(rng.uniform(-3, 3)), np.radians(rng.uniform(-3, 3)), np.radians(rng.uniform(0, 360)))
+    ang = rng.uniform(0, 2 * np.pi)
+    # horizontal speed 0.5 h per second (slower when lower, as when approaching a landing spot):
+    # ventral flow 0.5 rad/s, ~17 px between frames 0.1 s apart
+    p1 = p0 + 0.05 * h * np.array([np.cos(ang), np.sin(ang), 0.0])
+    Rb1 = Rb0 @ euler_to_R(*np.radians(rng.uniform(-0.5, 0.5, 3)))
+    # telemetry: attitude from the gyro (exact here), displacement = EKF velocity × dt with 2 % error
+    p1_odo = p0 + (p1 - p0) * (1.0 + rng.normal(0, 0.02)) + np.r_[rng.normal(0, 0.005, 2), 0.0]
+    return dict(p0=p0, Rb0=Rb0, p1=p1, Rb1=Rb1, p1_odo=p1_odo, Rb1_odo=Rb1, dt=0.1, h=h)
+
+
 def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
     """Render ``n`` frame pairs of a scenario's ``split`` ("train" or "test"); returns (camera, plane, pairs)."""
     from ..camera import camera_pose
@@ -115,39 +154,19 @@ def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
     ren = Renderer(sc, camera, rng=rng)
     pairs = []
     for k in range(n):
-        if scenario_name == "corridor":
-            north = rng.uniform(1.0, 13.0) if split == "train" else rng.uniform(23.0, 35.0)
-            p0 = np.array([north, rng.uniform(-0.3, 0.3), -0.4])
-            yaw = np.radians(rng.uniform(-6, 6))
-            Rb0 = euler_to_R(np.radians(rng.uniform(-0.5, 0.5)), np.radians(rng.uniform(-0.5, 0.5)), yaw)
-            step = 0.08  # m forward between the frames
-            p1 = p0 + step * np.array([np.cos(yaw), np.sin(yaw), 0.0])
-            Rb1 = Rb0.copy()
-            # odometry: 1 % scale error; no knowledge of bumps
-            p1_odo = p0 + (p1 - p0) * (1.0 + rng.normal(0, 0.01))
-            Rb1_odo = Rb0
-            if k % 8 == 7:  # an unmodelled bump: 1.5° of pitch between the frames
-                Rb1 = Rb0 @ euler_to_R(0.0, np.radians(1.5), 0.0)
-            dt = 0.1
-        else:
-            north = rng.uniform(-20.0, -3.0) if split == "train" else rng.uniform(3.0, 20.0)
-            h = rng.uniform(6.0, 8.0)
-            p0 = np.array([north, rng.uniform(-10.0, 10.0), -h])
-            Rb0 = euler_to_R(np.radians(rng.uniform(-3, 3)), np.radians(rng.uniform(-3, 3)), np.radians(rng.uniform(0, 360)))
-            ang = rng.uniform(0, 2 * np.pi)
-            p1 = p0 + 0.35 * np.array([np.cos(ang), np.sin(ang), 0.0])
-            Rb1 = Rb0 @ euler_to_R(*np.radians(rng.uniform(-0.5, 0.5, 3)))
-            # telemetry: attitude from the gyro (exact here), displacement = EKF velocity × dt with 2 % error
-            p1_odo = p0 + (p1 - p0) * (1.0 + rng.normal(0, 0.02)) + np.r_[rng.normal(0, 0.005, 2), 0.0]
-            Rb1_odo = Rb1
-            dt = 0.1
-        R0, c0 = camera_pose(p0, Rb0, camera)
-        R1, c1 = camera_pose(p1, Rb1, camera)
-        R1o, c1o = camera_pose(p1_odo, Rb1_odo, camera)
-        r0 = ren.render(R0, c0)
+        for attempt in range(50):
+            pose = _draw_pose(scenario_name, split, k, rng, n)
+            R0, c0 = camera_pose(pose["p0"], pose["Rb0"], camera)
+            r0 = ren.render(R0, c0)
+            # a multicopter at height h does not fly over an obstacle taller than 0.6 h (nor does
+            # the landing planner need to classify one from that close)
+            if pose["h"] is None or not (np.nanmax(r0.height_above_ground_m) > 0.6 * pose["h"]):
+                break
+        R1, c1 = camera_pose(pose["p1"], pose["Rb1"], camera)
+        R1o, c1o = camera_pose(pose["p1_odo"], pose["Rb1_odo"], camera)
         r1 = ren.render(R1, c1)
         pairs.append(FramePair(r0.image, r1.image, r0.gray, r1.gray, r0.obstacle_id == -1, _true_flow(r0, camera, R1, c1),
-                               R0, c0, R1, c1, R1o, c1o, k * 1.0, k * 1.0 + dt))
+                               R0, c0, R1, c1, R1o, c1o, k * 1.0, k * 1.0 + pose["dt"]))
     return camera, sc.ground_plane, pairs
 
 
@@ -201,109 +220,145 @@ def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndar
     return motion_cue(pair.gray0, pair.gray1, mx, my, labels, n_regions, ground_flow_px=fg, **cue_kw), foe
 
 
-def _rates(pred: np.ndarray, truth: np.ndarray):
-    tp = np.count_nonzero(pred & truth)
-    fp = np.count_nonzero(pred & ~truth)
-    P = np.count_nonzero(truth)
-    N = truth.size - P
-    return tp, fp, P, N
-
-
-def _summary(counts):
-    c = np.asarray(counts, dtype=np.float64)  # (k, 4): tp, fp, P, N
-    tpr_i = c[:, 0] / np.maximum(c[:, 2], 1)
-    fpr_i = np.where(c[:, 3] > 0, c[:, 1] / np.maximum(c[:, 3], 1), np.nan)
-    return {
-        "tpr": float(np.mean(tpr_i)),
-        "fpr": float(np.nanmean(fpr_i)),
-        "tpr_pooled": float(c[:, 0].sum() / max(c[:, 2].sum(), 1)),
-        "fpr_pooled": float(c[:, 1].sum() / max(c[:, 3].sum(), 1)),
-        "n_images": int(len(c)),
-    }
+#: smaller grids for --quick (structure tests): the same code paths, fewer candidates
+QUICK_GRID = dict(radii=(1.0,), caps=(64,), weightings=("area",), betas=(0.25, 1.0), edge_cs=(0.0, 0.1),
+                  kappas_obstacle=(0.0, 4.0), kappas_ground=(0.0,))
+FULL_GRID = dict(radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
+                 edge_cs=(0.0, 0.025, 0.05, 0.1, 0.2, 0.4), kappas_obstacle=(0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0),
+                 kappas_ground=(0.0, 1.0, 2.0))
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,
-             params=None, model_kw: dict | None = None, gibbs_sweeps: int = 60, radii=(1.0, 2.0)) -> dict:
-    """Run every method on one scenario; returns the JSON-able result dict."""
-    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model
-    from ..surfaces.mrf import gibbs_anneal
+             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None) -> dict:
+    """Run every method on one scenario; returns the JSON-able result dict.
+
+    Parameters are chosen on the training images only (:func:`mav_ssl.surfaces.selection.select_parameters`,
+    ``n_folds``-fold cross-validation over ``grid``; the Gibbs schedule on ``n_anneal`` training
+    images); test images are used for nothing but the figures.
+    """
+    from dataclasses import replace
+
+    from ..surfaces.gaussians import GaussianSet
+    from ..surfaces.mrf import energy, gibbs_anneal
+    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model, labelled_gaussians
+    from ..surfaces.selection import SCHEDULES, image_counts, select_annealing, select_parameters, summarise
     from ..surfaces.world_model import WorldModel
 
-    params = params or SurfaceParams()
-    model_kw = model_kw or {}
-    t_start = time.perf_counter()
+    grid = dict(FULL_GRID if grid is None else grid)
+    defaults = SurfaceParams()
+    t = {}
+    t0 = time.perf_counter()
     camera, plane, train = make_pairs(scenario_name, "train", n_train, seed)
     _, _, test = make_pairs(scenario_name, "test", n_test, seed)
-    t_render = time.perf_counter() - t_start
+    t["render"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
     source = "odometry" if scenario_name == "corridor" else "flowfit"
-    clf0 = SurfaceClassifier(WorldModel(**model_kw), params)
+    clf0 = SurfaceClassifier(WorldModel(), defaults)
     fr_train = [clf0.describe(p.image0) for p in train]
     fr_test = [clf0.describe(p.image0) for p in test]
     cues_train = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_train)]
     cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
+    masks_train = [p.ground0 for p in train]
+    t["describe_and_motion"] = time.perf_counter() - t1
 
-    wm, cv_scores = fit_world_model(fr_train, [p.ground0 for p in train], radii=radii, params=params, model_kw=model_kw)
+    # -- parameters, on the training images only ---------------------------------------------
+    t1 = time.perf_counter()
+    labelled = [labelled_gaussians(f, m) for f, m in zip(fr_train, masks_train)]
+    sel = select_parameters(fr_train, masks_train, [c for c, _ in cues_train], labelled=labelled, n_folds=n_folds, **grid)
+    G = GaussianSet.concat([g for g, _ in labelled])
+    L = np.concatenate([lab for _, lab in labelled])
+    wm = WorldModel(merge_radius=sel.radius, max_per_label=sel.max_per_label).fit(G, L)
+    clf = SurfaceClassifier(wm, sel.params)
+    k_a = max(1, min(n_anneal, len(fr_train)))
+    probs_a, starts_a = [], []
+    for f in fr_train[:k_a]:
+        prob, lam, _ = clf.problem(f)
+        probs_a.append(prob)
+        starts_a.append(np.where(lam != 0, lam, -1))
+    sched, anneal_table = select_annealing(probs_a, starts_a, schedules or SCHEDULES, rng=[seed, 7])
+    params = replace(sel.params, gibbs_t_start=float(sched[0]), gibbs_t_end=float(sched[1]), gibbs_sweeps=int(sched[2]))
     clf = SurfaceClassifier(wm, params)
+    t["selection"] = time.perf_counter() - t1
 
-    out = {"scenario": scenario_name, "motion_source": source, "n_gaussians": wm.n_gaussians,
-           "n_ground_gaussians": int((wm.label_ == 1).sum()), "merge_radius": wm.merge_radius,
-           "merge_radius_cv_J": {str(k): v for k, v in cv_scores.items()}, "methods": {}}
-    energy_gap = []
-    rng = np.random.default_rng(seed)
+    # -- figures -----------------------------------------------------------------------------
+    t1 = time.perf_counter()
+    out = {
+        "scenario": scenario_name, "seed": seed, "motion_source": source, "n_train": n_train, "n_test": n_test,
+        "selection": {
+            "world_model": {"merge_radius": sel.radius, "max_per_label": sel.max_per_label,
+                            "n_gaussians": wm.n_gaussians, "cv_J": sel.cv_J["world_model"]},
+            "mrf": {"weighting": params.weighting, "beta": params.beta, "edge_c": params.edge_c, "cv_J": sel.cv_J["mrf"]},
+            "mrf_motion": {"kappa_ground": params.kappa_ground, "kappa_obstacle": params.kappa_obstacle,
+                           "cv_J": sel.cv_J.get("mrf_motion")},
+            "gibbs": {"t_start": params.gibbs_t_start, "t_end": params.gibbs_t_end, "sweeps": params.gibbs_sweeps,
+                      "mean_relative_excess_on_training": anneal_table},
+            "n_folds": n_folds,
+            "cv_scores": sel.scores,
+        },
+        "methods": {},
+    }
+    e_cut, e_gibbs = [], []
+    rng = np.random.default_rng([seed, 11])
     for split, frames, pairs, cues in (("train", fr_train, train, cues_train), ("test", fr_test, test, cues_test)):
         rows = {m: [] for m in ("world_model", "mrf", "mrf_gibbs", "mrf_motion")}
         for f, p, (cue, _) in zip(frames, pairs, cues):
-            r_wm = clf.classify(frame=f, mrf=False)
             r_mrf = clf.classify(frame=f)
-            r_mm = clf.classify(frame=f, motion=cue)
-            prob, lam, _ = clf.problem(f)
-            y_g, e_g = gibbs_anneal(prob, np.where(lam != 0, lam, -1), rng=rng, n_sweeps=gibbs_sweeps)
-            energy_gap.append(r_mrf.energy - e_g)
-            rows["world_model"].append(_rates(r_wm.ground_mask, p.ground0))
-            rows["mrf"].append(_rates(r_mrf.ground_mask, p.ground0))
-            rows["mrf_gibbs"].append(_rates((y_g == 1)[f.superpixels.labels], p.ground0))
-            rows["mrf_motion"].append(_rates(r_mm.ground_mask, p.ground0))
+            r_gibbs = clf.classify(frame=f, solver="gibbs", rng=rng)
+            e_cut.append(r_mrf.energy)
+            e_gibbs.append(r_gibbs.energy)
+            rows["world_model"].append(image_counts(clf.classify(frame=f, mrf=False).ground_mask, p.ground0))
+            rows["mrf"].append(image_counts(r_mrf.ground_mask, p.ground0))
+            rows["mrf_gibbs"].append(image_counts(r_gibbs.ground_mask, p.ground0))
+            rows["mrf_motion"].append(image_counts(clf.classify(frame=f, motion=cue).ground_mask, p.ground0))
         for m, c in rows.items():
-            out["methods"].setdefault(m, {})[split] = _summary(c)
+            out["methods"].setdefault(m, {})[split] = summarise(c)
+    t["classify"] = time.perf_counter() - t1
 
-    # self-supervised: 2 labelled images, then the motion cue teaches the model on the training pairs
+    # self-supervised: k labelled images, then the motion cue teaches the model on the training
+    # pairs. It gets the library's default MRF parameters: the ones chosen above used all the
+    # training labels, which this method is not supposed to have.
+    t1 = time.perf_counter()
     k = int(n_labelled_ssl)
-    wm_s = WorldModel(**model_kw)
+    wm_s = WorldModel()
     if k > 0:  # R chosen by CV on the k labelled images alone (folds of one image)
-        wm_s, _ = fit_world_model(fr_train[:k], [p.ground0 for p in train[:k]], radii=radii, params=params, model_kw=model_kw)
-    clf_s = SurfaceClassifier(wm_s, params)
+        wm_s, _ = fit_world_model(fr_train[:k], masks_train[:k], radii=grid.get("radii", (1.0, 2.0)), params=defaults)
+    clf_s = SurfaceClassifier(wm_s, defaults)
     added = 0
     for f, (cue, _) in zip(fr_train, cues_train):
-        r = clf_s.classify(frame=f, motion=cue)
-        added += clf_s.self_supervise(r, cue)
+        added += clf_s.self_supervise(clf_s.classify(frame=f, motion=cue), cue)
     ss = {}
     for split, frames, pairs, cues in (("train", fr_train, train, cues_train), ("test", fr_test, test, cues_test)):
-        ss[split] = _summary([_rates(clf_s.classify(frame=f, motion=c).ground_mask, p.ground0) for f, p, (c, _) in zip(frames, pairs, cues)])
-        ss[split + "_no_motion"] = _summary([_rates(clf_s.classify(frame=f).ground_mask, p.ground0) for f, p in zip(frames, pairs)])
-    ss.update(n_labelled=k, regions_taught=added, n_gaussians=wm_s.n_gaussians if k or added else 0)
+        ss[split] = summarise([image_counts(clf_s.classify(frame=f, motion=c).ground_mask, p.ground0)
+                               for f, p, (c, _) in zip(frames, pairs, cues)])
+        ss[split + "_no_motion"] = summarise([image_counts(clf_s.classify(frame=f).ground_mask, p.ground0)
+                                              for f, p in zip(frames, pairs)])
+    ss.update(n_labelled=k, regions_taught=added, n_gaussians=wm_s.n_gaussians)
     out["methods"]["self_supervised"] = ss
+    t["self_supervised"] = time.perf_counter() - t1
 
-    gap = np.asarray(energy_gap)
+    gap = np.asarray(e_cut) - np.asarray(e_gibbs)
+    tol = 1e-9 * (1.0 + np.abs(np.asarray(e_gibbs)))
     out["graphcut_vs_gibbs"] = {
         "n": int(gap.size),
-        "graphcut_above_gibbs": int(np.sum(gap > 1e-9 * (1.0 + np.abs(gap)))),
-        "max_graphcut_minus_gibbs": float(gap.max()),
-        "mean_gibbs_minus_graphcut": float(-gap.mean()),
+        "graphcut_above_gibbs": int(np.sum(gap > tol)),
+        "max_graphcut_minus_gibbs": float(gap.max()) if gap.size else 0.0,
+        "mean_gibbs_minus_graphcut": float(-gap.mean()) if gap.size else 0.0,
+        "energy_graphcut": [float(x) for x in e_cut],
+        "energy_gibbs": [float(x) for x in e_gibbs],
     }
-    foes = [c[1] for c in cues_train + cues_test]
+    allc = cues_train + cues_test
     out["motion_cue"] = {
-        "pairs": len(foes),
-        "accepted": int(sum(1 for c, _ in cues_train + cues_test if c.valid)),
-        "rejected_reasons": sorted({c.reason for c, _ in cues_train + cues_test if not c.valid}),
+        "pairs": len(allc),
+        "accepted": int(sum(1 for c, _ in allc if c.valid)),
+        "rejected_reasons": sorted({c.reason for c, _ in allc if not c.valid}),
     }
     if scenario_name == "corridor":
         bumped = [i for i in range(n_train) if i % 8 == 7] + [n_train + i for i in range(n_test) if i % 8 == 7]
-        allc = cues_train + cues_test
         out["motion_cue"]["bumps"] = len(bumped)
         out["motion_cue"]["bumps_rejected"] = int(sum(1 for i in bumped if not allc[i][0].valid))
         out["motion_cue"]["clean_rejected"] = int(sum(1 for i in range(len(allc)) if i not in bumped and not allc[i][0].valid))
     m = out["methods"]
-    J = {k: m[k]["test"]["tpr"] - m[k]["test"]["fpr"] for k in ("world_model", "mrf", "mrf_motion", "self_supervised")}
+    J = {k: m[k]["test"]["J"] for k in ("world_model", "mrf", "mrf_motion", "self_supervised")}
     out["acceptance"] = {
         "youden_J_test": J,
         "mrf_test_tpr>=0.95_and_fpr<=0.05": bool(m["mrf"]["test"]["tpr"] >= 0.95 and m["mrf"]["test"]["fpr"] <= 0.05),
@@ -311,7 +366,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         "mrf_motion_beats_mrf(J)": bool(J["mrf_motion"] > J["mrf"]),
         "graphcut_never_above_gibbs": out["graphcut_vs_gibbs"]["graphcut_above_gibbs"] == 0,
     }
-    out["time_s"] = {"render": t_render, "total": time.perf_counter() - t_start}
+    t["total"] = time.perf_counter() - t0
+    out["time_s"] = t
     return out
 
 
@@ -319,67 +375,126 @@ def measure_fps(pairs, camera, plane, clf, source: str, n: int = 10) -> dict:
     """Frame rate of the classifier (describe + world model + graph cut) on one thread, and with the
     motion cue (tracking, FOE check, expected motion, similarity) included.
 
-    OpenCV and BLAS are limited to one thread; ``fps`` is from the process's CPU time, which does
-    not count the time other processes on a shared machine take (``fps_wall`` does).
+    OpenCV and BLAS are limited to one thread. ``fps`` is wall-clock (time.perf_counter): it
+    includes whatever the other processes on the machine take from this one. ``fps_thread_cpu``
+    is from the thread's CPU time (time.thread_time), what the frame costs on an idle core.
     """
     from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
     sel = pairs[: max(1, min(n, len(pairs)))]
     with threadpool_limits(1):
-        clf.classify(sel[0].image0)
-        c0, w0 = time.process_time(), time.perf_counter()
+        clf.classify(sel[0].image0)  # warm-up (first-call allocations, imports)
+        c0, w0 = time.thread_time(), time.perf_counter()
         for p in sel:
             clf.classify(p.image0)
-        cpu, wall = (time.process_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
-        c0, w0 = time.process_time(), time.perf_counter()
+        cpu, wall = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
+        c0, w0 = time.thread_time(), time.perf_counter()
         for p in sel:
             f = clf.describe(p.image0)
             cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source)
             clf.classify(frame=f, motion=cue)
-        cpu_m, wall_m = (time.process_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
-    return {"fps": 1.0 / cpu, "fps_wall": 1.0 / wall, "fps_with_motion": 1.0 / cpu_m, "fps_with_motion_wall": 1.0 / wall_m,
-            "ms_per_frame": 1e3 * cpu, "ms_per_frame_with_motion": 1e3 * cpu_m, "frames": len(sel),
-            "size": [camera.width_px, camera.height_px]}
+        cpu_m, wall_m = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
+    return {"fps": 1.0 / wall, "fps_thread_cpu": 1.0 / cpu, "fps_with_motion": 1.0 / wall_m,
+            "fps_with_motion_thread_cpu": 1.0 / cpu_m, "ms_per_frame": 1e3 * wall, "ms_per_frame_thread_cpu": 1e3 * cpu,
+            "ms_per_frame_with_motion": 1e3 * wall_m, "ms_per_frame_with_motion_thread_cpu": 1e3 * cpu_m,
+            "frames": len(sel), "size": [camera.width_px, camera.height_px]}
 
 
 def add_arguments(parser) -> None:
     """Options of ``mav-ssl eval surfaces``."""
     parser.add_argument("--scenario", choices=SCENARIOS, action="append", help="scenario(s) to run (default: both)")
     parser.add_argument("--seed", type=int, default=0, help="seed of poses, noise and the Gibbs sampler")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="several seeds: every figure per seed, plus the spread of J and of the J differences")
     parser.add_argument("--n-train", type=int, default=25, help="training images per scenario (paper: 25)")
     parser.add_argument("--n-test", type=int, default=25, help="test images per scenario (paper: 25)")
-    parser.add_argument("--quick", action="store_true", help="6 training + 6 test images, for tests")
+    parser.add_argument("--quick", action="store_true", help="6 training + 6 test images and small grids, for tests")
+
+
+def _seed_summary(runs: dict) -> dict:
+    """Spread over seeds of the test J per method and of the two differences the acceptance uses."""
+    out = {}
+    names = next(iter(runs.values()))["scenarios"].keys()
+    for name in names:
+        per = {s: r["scenarios"][name]["acceptance"]["youden_J_test"] for s, r in runs.items()}
+        d1 = [j["mrf"] - j["world_model"] for j in per.values()]
+        d2 = [j["mrf_motion"] - j["mrf"] for j in per.values()]
+        tab = {"J_test": {str(s): j for s, j in per.items()}}
+        for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
+            v = [j[meth] for j in per.values()]
+            tab[meth] = {"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v))}
+        for key, d in (("mrf_minus_world_model", d1), ("mrf_motion_minus_mrf", d2)):
+            tab[key] = {"mean": float(np.mean(d)), "min": float(np.min(d)), "max": float(np.max(d)),
+                        "positive_in": f"{sum(x > 0 for x in d)}/{len(d)}"}
+        out[name] = tab
+    return out
 
 
 def run(args) -> dict:
     """Run the suite; returns the JSON object (progress goes to stderr)."""
+    from threadpoolctl import threadpool_limits
+
     names = list(args.scenario or SCENARIOS)
-    n_train, n_test = (6, 6) if getattr(args, "quick", False) else (args.n_train, args.n_test)
+    quick = getattr(args, "quick", False)
+    n_train, n_test = (6, 6) if quick else (args.n_train, args.n_test)
     if n_train < 2 or n_test < 1:
         raise ValueError(f"need n_train >= 2 and n_test >= 1, got {n_train}, {n_test}")
-    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams
+    seeds = list(getattr(args, "seeds", None) or [args.seed])
+    grid = QUICK_GRID if quick else FULL_GRID
+    from ..surfaces.pipeline import SurfaceClassifier
     from ..surfaces.world_model import WorldModel
 
-    result = {"suite": "surfaces", "seed": args.seed, "n_train": n_train, "n_test": n_test, "scenarios": {}}
-    for name in names:
-        _log(f"eval surfaces: {name} ({n_train} train + {n_test} test pairs)")
-        r = evaluate(name, n_train, n_test, args.seed)
-        result["scenarios"][name] = r
-        m = r["methods"]
-        for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
-            te = m[meth]["test"]
-            _log(f"  {meth:16s} test TPR {te['tpr']:.4f} FPR {te['fpr']:.4f}")
-    # speed on the landing field's frames (downward camera, the product's case)
-    camera, plane, pairs = make_pairs(names[0], "test", 10, args.seed + 1)
-    from ..surfaces.pipeline import fit_world_model
+    # one thread for OpenCV and BLAS throughout: the machine is shared, and multi-threaded BLAS on
+    # small matrices only spins
+    cv2.setNumThreads(1)
+    result = {"suite": "surfaces", "seed": seeds[0], "n_train": n_train, "n_test": n_test, "quick": bool(quick),
+              "grid": {k: list(v) for k, v in grid.items()}, "scenarios": {}}
+    runs = {}
+    with threadpool_limits(1):
+        for seed in seeds:
+            res = {}
+            for name in names:
+                _log(f"eval surfaces: {name}, seed {seed} ({n_train} train + {n_test} test pairs)")
+                r = evaluate(name, n_train, n_test, seed, grid=grid, n_folds=2 if quick else 3, n_anneal=2 if quick else 8,
+                             schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None)
+                res[name] = r
+                for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
+                    te = r["methods"][meth]["test"]
+                    _log(f"  {meth:16s} test TPR {te['tpr']:.4f} FPR {te['fpr']:.4f} J {te['J']:.4f}")
+                _log(f"  ({r['time_s']['total']:.1f} s)")
+            runs[seed] = {"scenarios": res}
+        result["scenarios"] = runs[seeds[0]]["scenarios"]
+        if len(seeds) > 1:
+            result["seeds"] = seeds
+            result["per_seed"] = {str(s): r["scenarios"] for s, r in runs.items() if s != seeds[0]}
+            result["seed_summary"] = _seed_summary(runs)
+            for name, tab in result["seed_summary"].items():
+                _log(f"  {name}: mrf-world_model J {tab['mrf_minus_world_model']}, mrf_motion-mrf J {tab['mrf_motion_minus_mrf']}")
 
-    frs = [SurfaceClassifier(WorldModel()).describe(p.image0) for p in pairs[:4]]
-    clf = SurfaceClassifier(fit_world_model(frs, [p.ground0 for p in pairs[:4]], radii=(2.0,))[0], SurfaceParams())
-    source = "odometry" if names[0] == "corridor" else "flowfit"
-    sp = measure_fps(pairs, camera, plane, clf, source, n=10)
-    sp["scenario"] = names[0]
+        # speed on the landing field's frames (downward camera, the product's case), with the
+        # classifier the evaluation chose for it
+        name = names[0]
+        sel = result["scenarios"][name]["selection"]
+        from ..surfaces.pipeline import SurfaceParams
+
+        n_fps = 3 if quick else 10
+        camera, plane, pairs = make_pairs(name, "test", n_fps, seeds[0] + 1)
+        cam_t, _, tr = make_pairs(name, "train", 4 if quick else 8, seeds[0])
+        from ..surfaces.pipeline import fit_world_model
+
+        params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf"]["beta"], edge_c=sel["mrf"]["edge_c"],
+                               kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"])
+        frs = [SurfaceClassifier(WorldModel()).describe(p.image0) for p in tr]
+        wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
+                                model_kw={"max_per_label": sel["world_model"]["max_per_label"]})
+        clf = SurfaceClassifier(wm, params)
+        source = "odometry" if name == "corridor" else "flowfit"
+        sp = measure_fps(pairs, camera, plane, clf, source, n=n_fps)
+    sp["scenario"] = name
+    sp["n_gaussians"] = wm.n_gaussians
     result["speed"] = sp
     result["fps"] = sp["fps"]
-    _log(f"  fps {sp['fps']:.1f} (with motion cue {sp['fps_with_motion']:.1f}) at 320x240, one thread")
+    _log(f"  fps {sp['fps']:.1f} wall-clock ({sp['fps_thread_cpu']:.1f} from thread CPU time); with the motion cue "
+         f"{sp['fps_with_motion']:.1f} ({sp['fps_with_motion_thread_cpu']:.1f}); 320x240, one thread")
     return result

@@ -172,11 +172,16 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.n
 
 
 def _sum_by_label(labels_flat: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:
-    """(n, d) float64 per-label column sums of (N, d) X (one sparse product, in X's precision)."""
+    """(n, d) float64 per-label column sums of (N, d) X (one sparse product, in X's precision).
+
+    The (n, N) indicator matrix is built in CSC form, whose column pointers are just 0..N (one
+    entry per pixel): no sort, unlike a COO → CSR conversion.
+    """
     import scipy.sparse as sp
 
     N = labels_flat.size
-    S = sp.csr_array((np.ones(N, X.dtype), (labels_flat, np.arange(N))), shape=(n, N))
+    S = sp.csc_array((np.ones(N, X.dtype), np.asarray(labels_flat, np.int32), np.arange(N + 1, dtype=np.int32)),
+                     shape=(n, N))
     return np.asarray(S @ X, dtype=np.float64)
 
 

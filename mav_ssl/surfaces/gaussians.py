@@ -121,19 +121,22 @@ def whitening(cov: np.ndarray, reg: float) -> np.ndarray:
     return np.linalg.solve(L, eye)
 
 
-def mahalanobis(points: np.ndarray, mean: np.ndarray, W: np.ndarray) -> np.ndarray:
+def mahalanobis(points: np.ndarray, mean: np.ndarray, W: np.ndarray, dtype=np.float64) -> np.ndarray:
     """(P, n) Mahalanobis distances of (P, d) points to n Gaussians given their whitenings W (n, d, d).
 
-    Computed as ``‖W_n x - W_n μ_n‖`` with one (P, d) × (d, n·d) product.
+    Computed as ``‖W_n x - W_n μ_n‖`` with one (P, d) × (d, n·d) product, in ``dtype`` (float32
+    halves the cost of classifying a frame; the distances are then good to ~1e-6 relative).
     """
-    X = np.asarray(points, dtype=np.float64)
+    X = np.asarray(points, dtype=dtype)
     n, d, _ = W.shape
     if n == 0:
         return np.zeros((X.shape[0], 0))
-    Wflat = W.reshape(n * d, d)  # rows: W_n's rows, Gaussian-major
+    Wd = np.asarray(W, dtype=dtype)
+    Wflat = Wd.reshape(n * d, d)  # rows: W_n's rows, Gaussian-major
     Y = (X @ Wflat.T).reshape(X.shape[0], n, d)
-    Wmu = np.einsum("nij,nj->ni", W, mean)
-    return np.sqrt(((Y - Wmu[None]) ** 2).sum(-1))
+    Y -= np.einsum("nij,nj->ni", Wd, np.asarray(mean, dtype=dtype))[None]
+    Y *= Y
+    return np.sqrt(Y.sum(-1)).astype(np.float64)
 
 
 def _kelly_from_lengths(a: np.ndarray, b: np.ndarray) -> np.ndarray:

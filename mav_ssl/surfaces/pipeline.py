@@ -34,9 +34,9 @@ from .gaussians import GaussianSet
 from .mrf import MRFProblem, energy, gibbs_anneal, local_field, solve_graphcut
 from .motion import MotionCue
 from .superpixels import RegionGraph, Superpixels, region_graph, segment
-from .world_model import GROUND, OBSTACLE, WorldModel
+from .world_model import GROUND, OBSTACLE, Classification, WorldModel
 
-__all__ = ["SurfaceParams", "RegionFrame", "SurfaceMap", "SurfaceClassifier", "describe", "sobel_magnitude",
+__all__ = ["SurfaceParams", "RegionFrame", "SurfaceMap", "SurfaceClassifier", "describe", "sobel_magnitude", "mrf_problem",
            "labelled_gaussians", "fit_world_model"]
 
 
@@ -59,12 +59,14 @@ class SurfaceParams:
         (the field scaled by the region's size over the mean size, each edge weight by its
         boundary length over the mean: the energy then approximates a pixel-level MRF, so a few
         small regions cannot outvote a large one).
+    gibbs_t_start, gibbs_t_end, gibbs_sweeps : annealing schedule of the Gibbs sampler
+        (``solver="gibbs"``): temperatures in energy units, geometric, over that many sweeps.
     """
 
-    seg_scale: float = 100.0
+    seg_scale: float = 70.0
     seg_sigma: float = 0.5
     seg_min_size_px: int = 40
-    seg_downsample: int = 2
+    seg_downsample: int = 3
     beta: float = 0.5
     edge_c: float = 0.1
     kappa_ground: float = 0.0
@@ -73,6 +75,9 @@ class SurfaceParams:
     prob_temperature: float = 1.0
     weighting: str = "area"
     min_inconsistency: float = 0.0
+    gibbs_t_start: float = 2.0
+    gibbs_t_end: float = 0.02
+    gibbs_sweeps: int = 60
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +129,32 @@ class SurfaceMap:
     frame: RegionFrame | None = None
     valid: bool = True
     reason: str = ""
+
+
+def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, motion: MotionCue | None = None) -> MRFProblem:
+    """The MRF of one frame: field ``h_i = π_i λ_i (+ motion terms)``, weights ``β exp(-c u_ij)``.
+
+    Parameters
+    ----------
+    frame : the frame's regions and graph.
+    cls : the world model's classification of ``frame.means`` (λ_i, π_i).
+    params : β, c, κ, the confidence cap and the weighting.
+    motion : the frame's motion cue, or None (an invalid cue is ignored).
+    """
+    p = params
+    pi = np.minimum(cls.confidence, p.confidence_cap)
+    h = pi * cls.label
+    if motion is not None and motion.valid:
+        o = np.maximum(motion.inconsistent - p.min_inconsistency, 0.0) / (1.0 - p.min_inconsistency)
+        h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * o
+    w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
+    if p.weighting == "area":
+        h = h * (frame.counts / max(frame.counts.mean(), 1.0))
+        bc = frame.graph.boundary_count
+        w = w * (bc / max(bc.mean(), 1.0)) if bc.size else w
+    elif p.weighting != "paper":
+        raise ValueError(f"weighting must be 'paper' or 'area', got {p.weighting!r}")
+    return MRFProblem(h, frame.graph.edges, w)
 
 
 def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
@@ -187,23 +218,11 @@ class SurfaceClassifier:
     def describe(self, image_bgr: np.ndarray) -> RegionFrame:
         return describe(image_bgr, self.params, self.bank)
 
-    def problem(self, frame: RegionFrame, motion: MotionCue | None = None):
-        """(MRFProblem, λ, π) for a frame and an optional motion cue."""
-        p = self.params
-        cls = self.world_model.classify(frame.means)
-        pi = np.minimum(cls.confidence, p.confidence_cap)
-        h = pi * cls.label
-        if motion is not None and motion.valid:
-            o = np.maximum(motion.inconsistent - p.min_inconsistency, 0.0) / (1.0 - p.min_inconsistency)
-            h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * o
-        w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
-        if p.weighting == "area":
-            h = h * (frame.counts / max(frame.counts.mean(), 1.0))
-            bc = frame.graph.boundary_count
-            w = w * (bc / max(bc.mean(), 1.0)) if bc.size else w
-        elif p.weighting != "paper":
-            raise ValueError(f"weighting must be 'paper' or 'area', got {p.weighting!r}")
-        return MRFProblem(h, frame.graph.edges, w), cls.label, pi
+    def problem(self, frame: RegionFrame, motion: MotionCue | None = None, cls: Classification | None = None):
+        """(MRFProblem, λ, π) for a frame and an optional motion cue (``cls``: the world model's
+        classification of the frame's regions, if already computed)."""
+        cls = self.world_model.classify(frame.means) if cls is None else cls
+        return mrf_problem(frame, cls, self.params, motion), cls.label, np.minimum(cls.confidence, self.params.confidence_cap)
 
     def classify(
         self,
@@ -244,7 +263,8 @@ class SurfaceClassifier:
                 y = solve_graphcut(prob)
             else:
                 y0 = np.where(lam != 0, lam, OBSTACLE)
-                y, _ = gibbs_anneal(prob, y0, rng=rng)
+                p = self.params
+                y, _ = gibbs_anneal(prob, y0, rng=rng, n_sweeps=p.gibbs_sweeps, t_start=p.gibbs_t_start, t_end=p.gibbs_t_end)
             e = energy(prob, y)
             f = local_field(prob, y)
         else:

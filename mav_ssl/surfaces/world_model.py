@@ -47,6 +47,11 @@ class Classification:
     d_obstacle: np.ndarray
 
 
+def _sqrt_lambda_max(cov: np.ndarray, reg: float) -> np.ndarray:
+    """(n,) sqrt(largest eigenvalue of C + reg·I) of (n, d, d) covariances."""
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, -1], 0.0) + reg)
+
+
 class WorldModel:
     """Population of labelled feature Gaussians, learned by D-Fusion (scikit-learn style).
 
@@ -123,63 +128,105 @@ class WorldModel:
         gaussians, labels = gaussians.take(keep), labels[keep]
         R = float(self.merge_radius)
 
-        # working buffers with spare capacity (appending one Gaussian must not copy the model)
+        # working buffers, one per label (merges never cross labels), with spare capacity
+        # (appending one Gaussian must not copy the model); `seq` is the creation order, which
+        # fixes the order of the result
         n0 = self.n_gaussians
-        cap = n0 + gaussians.n
-        cnt = np.zeros(cap)
-        mu = np.zeros((cap, d))
-        C = np.zeros((cap, d, d))
-        W = np.zeros((cap, d, d))
-        lab = np.zeros(cap, np.int8)
-        alive = np.zeros(cap, bool)
-        if n0:
-            cnt[:n0], mu[:n0], C[:n0], W[:n0], lab[:n0] = self.count_, self.mean_, self.cov_, self.whitening_, self.label_
-            alive[:n0] = True
-        used = n0
         W_new = whitening(gaussians.cov, self.reg) if gaussians.n else np.zeros((0, d, d))
+        # sqrt of the largest eigenvalue of each regularised covariance: ‖x‖ / smax ≤ ‖W x‖, a cheap
+        # lower bound on the Mahalanobis length that rules most candidates out before their d×d
+        # whitenings are touched
+        smax_new = _sqrt_lambda_max(gaussians.cov, self.reg) if gaussians.n else np.zeros(0)
+        bufs = {}
+        for lg in (GROUND, OBSTACLE):
+            old = np.flatnonzero(self.label_ == lg) if n0 else np.zeros(0, int)
+            cap = old.size + int(np.count_nonzero(labels == lg))
+            b = dict(cnt=np.zeros(cap), mu=np.zeros((cap, d)), C=np.zeros((cap, d, d)), W=np.zeros((cap, d, d)),
+                     smax=np.ones(cap), seq=np.zeros(cap, np.int64), alive=np.zeros(cap, bool), used=old.size, dead=0)
+            if old.size:
+                b["cnt"][: old.size], b["mu"][: old.size], b["C"][: old.size] = self.count_[old], self.mean_[old], self.cov_[old]
+                b["W"][: old.size], b["seq"][: old.size], b["alive"][: old.size] = self.whitening_[old], old, True
+                b["smax"][: old.size] = _sqrt_lambda_max(self.cov_[old], self.reg)
+            bufs[lg] = b
+        seq = n0
+        _DEAD = 1e150  # the mean of a merged-away Gaussian: its distance bound is then never <= R
 
-        def kelly_to(k_mu, k_W, cand):
-            diff = k_mu[None, :] - mu[cand]  # (m, d)
-            a = np.sqrt((np.einsum("mij,mj->mi", W[cand], diff) ** 2).sum(1))  # under each candidate's C
-            b = np.sqrt(((diff @ k_W.T) ** 2).sum(1))  # under the new Gaussian's C
-            return _kelly_from_lengths(a, b)
+        def nearest(b, k_mu, k_W, k_smax, exclude=-1):
+            """(index, Kelly distance) of the nearest live Gaussian of buffer b if it is <= R, else (-1, inf)."""
+            m = b["used"]
+            diff = k_mu[None, :] - b["mu"][:m]  # (m, d)
+            bb = np.sqrt(((diff @ k_W.T) ** 2).sum(1))  # under the new Gaussian's C: one (m, d)(d, d) product
+            # r = ab/(a+b) grows with a, and a >= ‖d‖/smax_m: only the candidates whose bound is
+            # <= R can merge, the others need no gather of their d×d whitening
+            bound = _kelly_from_lengths(np.sqrt((diff**2).sum(1)) / b["smax"][:m], bb)
+            if exclude >= 0:
+                bound[exclude] = np.inf
+            near = np.flatnonzero(bound <= R)
+            if near.size == 0:
+                return -1, np.inf
+            a = np.sqrt((np.einsum("mij,mj->mi", b["W"][near], diff[near]) ** 2).sum(1))  # under each candidate's C
+            r = _kelly_from_lengths(a, bb[near])
+            j = int(np.argmin(r))
+            return (int(near[j]), float(r[j])) if r[j] <= R else (-1, np.inf)
+
+        def set_whitening(b, k):
+            b["W"][k] = whitening(b["C"][k][None], self.reg)[0]
+            b["smax"][k] = _sqrt_lambda_max(b["C"][k][None], self.reg)[0]
 
         order = np.argsort(-gaussians.count, kind="stable")
         for g in order:
-            lg = labels[g]
-            cand = np.flatnonzero(alive[:used] & (lab[:used] == lg))
-            if cand.size:
-                r = kelly_to(gaussians.mean[g], W_new[g], cand)
-                j = int(np.argmin(r))
-            if cand.size and r[j] <= R:
-                k = int(cand[j])
-                cnt[k], mu[k], C[k] = merge(cnt[k], mu[k], C[k], gaussians.count[g], gaussians.mean[g], gaussians.cov[g])
-                W[k] = whitening(C[k][None], self.reg)[0]
+            b = bufs[int(labels[g])]
+            k, _ = nearest(b, gaussians.mean[g], W_new[g], smax_new[g])
+            if k >= 0:
+                b["cnt"][k], b["mu"][k], b["C"][k] = merge(b["cnt"][k], b["mu"][k], b["C"][k],
+                                                           gaussians.count[g], gaussians.mean[g], gaussians.cov[g])
+                set_whitening(b, k)
                 # cascade: the grown Gaussian absorbs same-label Gaussians now within R of it
                 while True:
-                    others = np.flatnonzero(alive[:used] & (lab[:used] == lg))
-                    others = others[others != k]
-                    if others.size == 0:
+                    o, _ = nearest(b, b["mu"][k], b["W"][k], b["smax"][k], exclude=k)
+                    if o < 0:
                         break
-                    r2 = kelly_to(mu[k], W[k], others)
-                    j2 = int(np.argmin(r2))
-                    if r2[j2] > R:
-                        break
-                    o = int(others[j2])
-                    cnt[k], mu[k], C[k] = merge(cnt[k], mu[k], C[k], cnt[o], mu[o], C[o])
-                    W[k] = whitening(C[k][None], self.reg)[0]
-                    alive[o] = False
+                    b["cnt"][k], b["mu"][k], b["C"][k] = merge(b["cnt"][k], b["mu"][k], b["C"][k], b["cnt"][o], b["mu"][o], b["C"][o])
+                    set_whitening(b, k)
+                    b["alive"][o] = False
+                    b["mu"][o] = _DEAD
+                    b["dead"] += 1
+                if b["dead"] > 16 and 2 * b["dead"] > b["used"]:  # mostly dead: compact, order kept
+                    live = np.flatnonzero(b["alive"][: b["used"]])
+                    for key in ("cnt", "mu", "C", "W", "smax", "seq", "alive"):
+                        b[key][: live.size] = b[key][live]
+                    b["used"], b["dead"] = live.size, 0
             else:
-                cnt[used], mu[used], C[used], W[used], lab[used] = (
-                    gaussians.count[g], gaussians.mean[g], gaussians.cov[g], W_new[g], lg)
-                alive[used] = True
-                used += 1
+                u = b["used"]
+                b["cnt"][u], b["mu"][u], b["C"][u], b["W"][u] = gaussians.count[g], gaussians.mean[g], gaussians.cov[g], W_new[g]
+                b["smax"][u], b["seq"][u], b["alive"][u] = smax_new[g], seq, True
+                b["used"] = u + 1
+                seq += 1
 
-        idx = np.flatnonzero(alive[:used])
-        idx = self._prune(cnt[idx], lab[idx], idx)
+        parts = {key: [] for key in ("cnt", "mu", "C", "W", "seq", "lab")}
+        for lg, b in bufs.items():
+            live = np.flatnonzero(b["alive"][: b["used"]])
+            for key in ("cnt", "mu", "C", "W", "seq"):
+                parts[key].append(b[key][live])
+            parts["lab"].append(np.full(live.size, lg, np.int8))
+        cat = {key: np.concatenate(v) for key, v in parts.items()}
+        srt = np.argsort(cat["seq"], kind="stable")
+        cnt, mu, C, W, lab = (cat[key][srt] for key in ("cnt", "mu", "C", "W", "lab"))
+        idx = self._prune(cnt, lab, np.arange(cnt.size))
         self.count_, self.mean_, self.cov_, self.label_ = cnt[idx], mu[idx], C[idx], lab[idx]
         self.whitening_ = W[idx]
         return self
+
+    def pruned(self, max_per_label: int) -> "WorldModel":
+        """A copy keeping, per label, the ``max_per_label`` Gaussians of largest count (as if fitted
+        with that ``max_per_label``: pruning is the last step of D-Fusion)."""
+        self._check_fitted()
+        m = WorldModel(merge_radius=self.merge_radius, reg=self.reg, max_per_label=max_per_label, min_count=self.min_count)
+        m._check_params()
+        idx = m._prune(self.count_, self.label_, np.arange(self.n_gaussians))
+        m.count_, m.mean_, m.cov_, m.label_ = self.count_[idx], self.mean_[idx], self.cov_[idx], self.label_[idx]
+        m.whitening_ = self.whitening_[idx]
+        return m
 
     def _prune(self, counts, labels, idx):
         """Keep the Gaussians from the largest regions: per label the top ``max_per_label`` by count, >= min_count."""
@@ -198,7 +245,8 @@ class WorldModel:
         X = np.asarray(means, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != self.mean_.shape[1]:
             raise ValueError(f"means must be (P, {self.mean_.shape[1]}), got {X.shape}")
-        return mahalanobis(X, self.mean_, self.whitening_)
+        # float32: a frame's classification needs no more (region means are float32 sums anyway)
+        return mahalanobis(X, self.mean_, self.whitening_, dtype=np.float32)
 
     def classify(self, means: np.ndarray) -> Classification:
         """Nearest-Gaussian label λ_i (eq. 3) and confidence π_i (eq. 5) of P region means."""
