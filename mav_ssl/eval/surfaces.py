@@ -1,25 +1,33 @@
 """`mav-ssl eval surfaces`: traversable-surface classification on two rendered scenarios.
 
-For each scenario (``landing_field_surfaces``: downward MAV camera at 6–8 m; ``corridor``:
-forward-looking camera 0.4 m above the floor of an indoor corridor) 25 training and 25 test images
-are rendered, each with the next frame of the motion (for the motion cue) and the renderer's
-ground truth (``obstacle_id == -1`` is ground). Reported per method, on training and test images,
-as the paper's Table I: mean over images of the ground true-positive rate (ground pixels called
-ground / ground pixels) and false-positive rate (non-ground pixels called ground / non-ground
-pixels), plus the pooled pixel rates.
+For each scenario (``landing_field_surfaces``: downward MAV camera at 3–8 m, views stratified over
+each half of the field; ``corridor``: forward-looking camera 0.4 m above the floor of an indoor
+corridor) 25 training and 25 test images are rendered, each with the next frame of the motion (for
+the motion cue) and the renderer's ground truth (``obstacle_id == -1`` is ground). Reported per
+method, on training and test images, as the paper's Table I: mean over images of the ground
+true-positive rate (ground pixels called ground / ground pixels) and false-positive rate
+(non-ground pixels called ground / non-ground pixels), their difference J (Youden), and the
+pooled pixel rates. "Beats" is decided on J.
 
-Methods: ``world_model`` (nearest Gaussian, no MRF), ``mrf`` (graph cut), ``mrf_motion`` (with the
-ground-plane motion cue ζ), ``self_supervised`` (world model built from 2 labelled training images
-and then taught by the confident motion cue on the 25 training frame pairs, no other labels;
-classified with the motion cue). Also: graph cut vs the Gibbs sampler's energy on every image, the
-FOE check's acceptance, and the classifier's frame rate at 320×240 on one thread.
+Every parameter is chosen on the training images only (:mod:`mav_ssl.surfaces.selection`,
+3-fold cross-validation): the world model's merge radius; then the MRF's weighting, β and c on
+that world model; then the motion weights κ_g, κ_o; and the Gibbs annealing schedule by the energy
+it reaches on 8 training images. The test images are used for the figures and nothing else.
+
+Methods: ``world_model`` (nearest Gaussian, no MRF), ``mrf`` (graph cut), ``mrf_gibbs`` (the
+paper's annealed Gibbs sampler on the same energy), ``mrf_motion`` (with the ground-plane motion
+cue ζ), ``self_supervised`` (world model built from 2 labelled training images and then taught by
+the confident motion cue on the 25 training frame pairs, no other labels; the library's default
+MRF parameters; classified with the motion cue). Also: graph cut vs the Gibbs sampler's energy on
+every image, the FOE check's acceptance, and the classifier's frame rate at 320×240 on one thread
+(wall clock and thread CPU time). ``--seeds`` repeats everything per seed and reports the spread.
 
 Motion cue: landing field — CornerTracker → derotate (ideal gyro: the true attitude change) →
 fit_planar_flow (linear), checked against telemetry's ventral flow (velocity with 2 % error,
 height) so that a box top that won RANSAC is not taken for the ground → predicted ground motion;
-corridor — wheel odometry (with 1 % scale
-noise) → ground homography. In the corridor 3 of every 25 pairs have an unmodelled 1.5° pitch
-bump between the frames that the odometry does not know; the FOE check is expected to reject them.
+corridor — wheel odometry (with 1 % scale noise) → ground homography. In the corridor 3 of every
+25 pairs have an unmodelled 1.5° pitch bump between the frames that the odometry does not know;
+the FOE check is expected to reject them.
 """
 from __future__ import annotations
 
@@ -224,8 +232,8 @@ def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndar
 QUICK_GRID = dict(radii=(1.0,), caps=(64,), weightings=("area",), betas=(0.25, 1.0), edge_cs=(0.0, 0.1),
                   kappas_obstacle=(0.0, 4.0), kappas_ground=(0.0,))
 FULL_GRID = dict(radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
-                 edge_cs=(0.0, 0.025, 0.05, 0.1, 0.2, 0.4), kappas_obstacle=(0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0),
-                 kappas_ground=(0.0, 1.0, 2.0))
+                 edge_cs=(0.0, 0.025, 0.05, 0.1, 0.2, 0.4), kappas_obstacle=(0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0),
+                 kappas_ground=(0.0, 1.0, 2.0, 4.0))
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,

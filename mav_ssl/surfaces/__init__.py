@@ -5,7 +5,9 @@ from .gaussians import GaussianSet, kelly_distance, mahalanobis, merge, pairwise
 from .motion import (FOECheck, MotionCue, foe_check, ground_homography, homography_from_poses, homography_map,
                      motion_cue, patch_similarity, planar_fit_map, track_corners)
 from .mrf import MRFProblem, energy, gibbs_anneal, solve_graphcut
-from .pipeline import RegionFrame, SurfaceClassifier, SurfaceMap, SurfaceParams, describe, fit_world_model, labelled_gaussians
+from .pipeline import (RegionFrame, SurfaceClassifier, SurfaceMap, SurfaceParams, describe, fit_world_model, labelled_gaussians,
+                       mrf_problem)
+from .selection import Selection, image_counts, select_annealing, select_parameters, summarise
 from .superpixels import RegionGraph, Superpixels, region_graph, segment
 from .world_model import GROUND, OBSTACLE, Classification, WorldModel
 
@@ -16,6 +18,7 @@ __all__ = [
     "motion_cue", "patch_similarity", "planar_fit_map", "track_corners",
     "MRFProblem", "energy", "gibbs_anneal", "solve_graphcut",
     "RegionFrame", "SurfaceClassifier", "SurfaceMap", "SurfaceParams", "describe", "fit_world_model", "labelled_gaussians",
+    "mrf_problem", "Selection", "image_counts", "select_annealing", "select_parameters", "summarise",
     "RegionGraph", "Superpixels", "region_graph", "segment",
     "GROUND", "OBSTACLE", "Classification", "WorldModel",
 ]
