@@ -231,7 +231,7 @@ def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndar
 #: smaller grids for --quick (structure tests): the same code paths, fewer candidates
 QUICK_GRID = dict(radii=(1.0,), caps=(64,), weightings=("area",), betas=(0.25, 1.0), edge_cs=(0.0, 0.1),
                   kappas_obstacle=(0.0, 4.0), kappas_ground=(0.0,))
-FULL_GRID = dict(radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
+FULL_GRID = dict(radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
                  edge_cs=(0.0, 0.025, 0.05, 0.1, 0.2, 0.4), kappas_obstacle=(0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0),
                  kappas_ground=(0.0, 1.0, 2.0, 4.0))
 
