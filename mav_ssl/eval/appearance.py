@@ -15,7 +15,9 @@ ground truth; only this scorer reads it.  Then, with learning off, it is tested 
   ``entropy_mean_e1``: mean entropy (bits) of the (discounted) posterior.  For scale,
   ``nrmse_test_cover_oracle`` / ``nrmse_test_geometry_oracle`` are the same measure for a least-
   squares fit of ε* *on this test set itself* from the true obstacle cover (and the true
-  parallax-weighted cover): how much of ε* any frame-level predictor can explain.
+  parallax-weighted cover): how much of ε* any frame-level predictor can explain;
+  ``nrmse_test_texture_cover_oracle`` fits it on the true cover of each obstacle texture (perfect
+  texture recognition, no height within a texture).
 * **the paper's protocol** — a random ``HOLDOUT_FRACTION`` of the learning frames withheld from the
   learners (the paper splits its frames 80/20 at random): ``nrmse_test_random_frames``,
   ``nb_error_e1_random_frames``.  Neighbouring frames are near-duplicates, so this is optimistic;
@@ -66,6 +68,7 @@ class SimFrame:
     cover: float                 # obstacle fraction of the central window (truth)
     full_cover: float = 0.0      # obstacle fraction of the whole view (truth)
     parallax: float = 0.0        # mean over pixels of h / (H_cam - h): the relative flow excess (truth)
+    texture_cover: tuple = ()    # obstacle fraction of the whole view per obstacle texture (truth)
 
 
 def _central(mask: np.ndarray, wh=CENTRAL_WH) -> np.ndarray:
@@ -79,6 +82,9 @@ def simulate(renderer, flight, camera: CameraModel, rng):
     from ..flow import CornerTracker, derotate, fit_planar_flow, integrate_rates
 
     tracker = CornerTracker()
+    # obstacle index -> index of its texture: what appearance could at best tell apart
+    names = sorted({o.texture.name for o in renderer.scenario.obstacles})
+    tex_of = np.array([names.index(o.texture.name) for o in renderer.scenario.obstacles] + [len(names)])
     for i in range(flight.n_frames):
         R_ned_cam, c = camera_pose(flight.p_ned[i], flight.R_ned_body[i], camera)
         r = renderer.render(R_ned_cam, c)
@@ -93,7 +99,9 @@ def simulate(renderer, flight, camera: CameraModel, rng):
         h = np.nan_to_num(r.height_above_ground_m, nan=0.0)
         h_cam = float(flight.height_above_ground_m[i])
         par = float(np.mean(np.clip(h, 0.0, 0.95 * h_cam) / (h_cam - np.clip(h, 0.0, 0.95 * h_cam))))
-        yield SimFrame(r.image, fit, mask, float(_central(mask).mean()), float(mask.mean()), par)
+        tc = np.bincount(tex_of[r.obstacle_id.ravel()], minlength=len(names) + 1)[:-1] / mask.size
+        yield SimFrame(r.image, fit, mask, float(_central(mask).mean()), float(mask.mean()), par,
+                       tuple(float(x) for x in tc))
 
 
 def survey_passes(targets_ne, rng, *, height_m=HEIGHT_M, speed_m_s=SPEED_M_S, duration_s=PASS_S, fps=FPS):
@@ -144,7 +152,7 @@ class _Scores:
         self.nb_cls, self.pred_cls, self.flow_cls = [], [], []
         self.entropy, self.entropy_nb, self.familiar = [], [], []
         self.central_hat, self.cover, self.flow_valid_eps = [], [], []
-        self.full_cover, self.parallax = [], []
+        self.full_cover, self.parallax, self.texture_cover = [], [], []
 
     def add(self, S, frame: SimFrame):
         from ..appearance.online import training_gate
@@ -165,6 +173,7 @@ class _Scores:
         self.cover.append(frame.cover)
         self.full_cover.append(frame.full_cover)
         self.parallax.append(frame.parallax)
+        self.texture_cover.append(frame.texture_cover)
         fit = frame.fit
         self.flow_valid_eps.append(float(fit.roughness_px) if fit is not None and fit.valid else np.nan)
 
@@ -191,6 +200,12 @@ class _Scores:
             Z1 = Z[:, [0, 2]]
             w1, *_ = np.linalg.lstsq(Z1, a["eps_star"][g], rcond=None)
             out["nrmse_cover_oracle"] = float(np.sqrt(np.mean((Z1 @ w1 - a["eps_star"][g]) ** 2)) / rng_y) if rng_y > 0 else None
+            # ... and on the true cover of each obstacle texture: the best a frame-level predictor
+            # that recognises every texture perfectly (but not the height within it) can do
+            Zt = np.c_[a["texture_cover"][g], np.ones(int(g.sum()))]
+            wt, *_ = np.linalg.lstsq(Zt, a["eps_star"][g], rcond=None)
+            out["nrmse_texture_cover_oracle"] = (float(np.sqrt(np.mean((Zt @ wt - a["eps_star"][g]) ** 2)) / rng_y)
+                                                 if rng_y > 0 else None)
             fc = a["flow_cls"][g]
             nb = a["nb_cls"][g]
             ok = np.isfinite(nb)
@@ -214,6 +229,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--color", choices=("yuv", "gray"), default="yuv", help="texton colour mode (default yuv)")
     parser.add_argument("--pyramid-level", type=int, default=1,
                         help="image pyramid level of the patches (default 1 = half resolution)")
+    parser.add_argument("--n-textons", type=int, default=30, help="texton dictionary size (default 30, at most 32)")
+    parser.add_argument("--n-patches", type=int, default=100,
+                        help="random patches per frame and window (default 100)")
 
 
 def run(args) -> dict:
@@ -256,6 +274,7 @@ def run(args) -> dict:
 
     # --- learning in E1 ---------------------------------------------------------------------------
     D = TextonDictionary(color=args.color, chroma_scale=4.0, pyramid_level=args.pyramid_level,
+                         n_textons=int(getattr(args, "n_textons", 30)), n_patches=int(getattr(args, "n_patches", 100)),
                          rng=np.random.default_rng(args.seed + 4))
     S = AppearanceSSL(D, make_regressor(args.regressor))
     n_learn = n_trained = 0
@@ -330,6 +349,7 @@ def run(args) -> dict:
         "nb_error_e1_random_frames": nb_random,
         "nrmse_test_cover_oracle": test.get("nrmse_cover_oracle"),
         "nrmse_test_geometry_oracle": test.get("nrmse_geometry_oracle"),
+        "nrmse_test_texture_cover_oracle": test.get("nrmse_texture_cover_oracle"),
         "rmse_test_px": test.get("rmse_px"),
         "eps_star_range_test_px": test.get("eps_star_range_px"),
         "threshold_px": S.threshold_,
