@@ -229,6 +229,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--color", choices=("yuv", "gray"), default="yuv", help="texton colour mode (default yuv)")
     parser.add_argument("--pyramid-level", type=int, default=1,
                         help="image pyramid level of the patches (default 1 = half resolution)")
+    parser.add_argument("--chroma-scale", type=float, default=4.0,
+                        help="chroma difference worth one texton feature unit (default 4)")
     parser.add_argument("--n-textons", type=int, default=30, help="texton dictionary size (default 30, at most 32)")
     parser.add_argument("--n-patches", type=int, default=100,
                         help="random patches per frame and window (default 100)")
@@ -273,7 +275,7 @@ def run(args) -> dict:
             yield from simulate(renderer, flight, camera, fit_rng)
 
     # --- learning in E1 ---------------------------------------------------------------------------
-    D = TextonDictionary(color=args.color, chroma_scale=4.0, pyramid_level=args.pyramid_level,
+    D = TextonDictionary(color=args.color, chroma_scale=float(getattr(args, "chroma_scale", 4.0)), pyramid_level=args.pyramid_level,
                          n_textons=int(getattr(args, "n_textons", 30)), n_patches=int(getattr(args, "n_patches", 100)),
                          rng=np.random.default_rng(args.seed + 4))
     S = AppearanceSSL(D, make_regressor(args.regressor))
