@@ -201,3 +201,35 @@ def test_bad_configuration_raises():
         AppearanceSSL(threshold="median")
     with pytest.raises(ValueError, match="learner is not fitted|before the learner"):
         AppearanceSSL().roughness_map(GRASS[:240, :320])
+
+
+def test_non_linear_learner_gets_the_papers_window_map():
+    """A kNN learner is not linear in the histogram, so the fast per-texton map cannot serve it:
+    its dense map is the paper's sliding-window procedure, window for window."""
+    from mav_ssl.appearance.dense_map import sliding_window_map
+    from mav_ssl.appearance.online import AppearanceSSL, default_dictionary
+    from mav_ssl.appearance.regression import KNNRoughnessRegressor
+
+    class Fit:  # a trustworthy flow label
+        valid, reason, mean_flow_px, n_inliers, roughness_rel = True, "", 3.0, 100, float("nan")
+
+        def __init__(self, eps):
+            self.roughness_px = eps
+
+    rng = np.random.default_rng(3)
+    tex = cv2.imread(str(TEX / "gravel.png"))
+    frames = [np.ascontiguousarray(np.roll(tex, 17 * k, axis=1)[:240, :320]) for k in range(6)]
+    D = default_dictionary(rng)
+    S = AppearanceSSL(D, regressor=KNNRoughnessRegressor(), min_train=4, refit_every=10 ** 9)
+    for i in range(600):
+        S.update(frames[i % len(frames)], Fit(float(rng.uniform(0.05, 1.0))))
+        if D.frozen_ and S.fitted:
+            break
+    if not S.fitted:
+        D.freeze()
+        for f in frames:
+            S.update(f, Fit(float(rng.uniform(0.05, 1.0))))
+    assert S.fitted
+    m = S.roughness_map(frames[0])
+    ref = sliding_window_map(D, S.regressor, frames[0], S.map_window_px, rng=0)
+    np.testing.assert_array_equal(m.values, ref.values)

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import load_npz, save_npz
-from .dense_map import RoughnessMap, roughness_map
+from .dense_map import RoughnessMap, roughness_map, sliding_window_map
 from .patches import PatchSet
 from .regression import KNNRoughnessRegressor, LinearRoughnessRegressor
 from .textons import TextonDictionary, texton_histogram
@@ -356,10 +356,17 @@ class AppearanceSSL:
 
     # ------------------------------------------------------------------ maps
     def roughness_map(self, image: np.ndarray) -> RoughnessMap:
-        """Fast dense ε̂ map of the whole image (see :mod:`mav_ssl.appearance.dense_map`)."""
+        """Dense ε̂ map of the whole image (see :mod:`mav_ssl.appearance.dense_map`).
+
+        A linear learner gets the fast map (per-texton weights, box filter); any other learner
+        (k-nearest neighbours) is not linear in the histogram, so it gets the paper's sliding-window
+        procedure, which is ~70x slower but exact for it.
+        """
         if not self.fitted:
             raise ValueError("no roughness map before the learner is fitted")
-        return roughness_map(self.dictionary, self.regressor, image, self.map_window_px, self.map_stride_px)
+        if hasattr(self.regressor, "texton_weights"):
+            return roughness_map(self.dictionary, self.regressor, image, self.map_window_px, self.map_stride_px)
+        return sliding_window_map(self.dictionary, self.regressor, image, self.map_window_px, rng=0)
 
     def obstacle_mask(self, image: np.ndarray) -> np.ndarray:
         """(H, W) bool: pixels whose 50 × 50 window has ε̂ above ε̂_th (the dense map thresholded
