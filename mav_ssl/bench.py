@@ -130,7 +130,7 @@ def run(args) -> dict:
         stages["flow_total"] = stages["track"] + stages["derotate"] + stages["fit"]
         baselines, ratios = {}, {}
         if not args.no_appearance:
-            from .appearance.bench import bench_appearance
+            from .bench_appearance import bench_appearance
 
             info("timing appearance stages ...")
             app = bench_appearance([r.image for r in renders], seed=args.seed)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from mav_ssl.appearance.bench import bench_appearance
+from mav_ssl.bench_appearance import bench_appearance
 
 TEX = Path(__file__).resolve().parents[1] / "mav_ssl" / "sim" / "data" / "textures"
 

@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from .dense_map import sliding_window_map
-from .online import AppearanceSSL, default_dictionary
-from .textons import TextonDictionary
+from .appearance.dense_map import sliding_window_map
+from .appearance.online import AppearanceSSL, default_dictionary
+from .appearance.textons import TextonDictionary
 
 
 class _Fit:
