@@ -6,7 +6,7 @@ from mav_ssl.landing.maps import footprint_safe, fuse_landing_maps, roughness_be
 
 
 def _grid(rng, shape=(30, 40)):
-    return rng.uniform(0, 3, shape), rng.uniform(0, 1, shape), rng.uniform(0, np.log(2), shape)
+    return rng.uniform(0, 3, shape), rng.uniform(0, 1, shape), rng.uniform(0, 1.0, shape)
 
 
 def test_bounds_and_monotonicity():
@@ -43,11 +43,15 @@ def test_conservative_either_confident_obstacle_makes_unsafe():
 
 def test_uncertain_appearance_cannot_outvote_nor_certify():
     shape = (10, 10)
-    # appearance says "rough" but with maximal entropy: no information; surfaces certain ground → safe
-    m = fuse_landing_maps(np.full(shape, 5.0), np.ones(shape), np.full(shape, np.log(2)))
+    # appearance says "rough" but with maximal entropy (an even posterior, in the appearance
+    # module's own units): no information; surfaces certain ground → safe
+    from mav_ssl.appearance.uncertainty import binary_entropy_bits
+
+    h_max = binary_entropy_bits(0.5)
+    m = fuse_landing_maps(np.full(shape, 5.0), np.ones(shape), np.full(shape, h_max))
     assert m.obstacle_belief.max() == pytest.approx(0.0, abs=1e-6) and m.safe.all()
     # alone, a clueless learner is "don't know" (0.5), which is not safe
-    alone = fuse_landing_maps(np.zeros(shape), None, np.full(shape, np.log(2)))
+    alone = fuse_landing_maps(np.zeros(shape), None, np.full(shape, h_max))
     assert alone.obstacle_belief == pytest.approx(0.5) and not alone.safe.any()
     # and the lost certainty shows in the cost: higher than with a confident smooth reading
     m_ok = fuse_landing_maps(np.zeros(shape), np.ones(shape), np.zeros(shape))

@@ -4,7 +4,8 @@ Inputs (any one may be missing):
 
 * the appearance path's dense roughness map ε̂ (Ho et al. 2015; ``RoughnessMap.to_image()``,
   (H, W), px/frame like the flow roughness it was trained on) and its uncertainty, the Shannon
-  entropy H of the texton learner (a scalar for the frame or an (H, W) map, nats);
+  entropy H of the texton learner (a scalar for the frame or an (H, W) map, bits, as
+  ``mav_ssl.appearance`` reports it);
 * the surfaces path's ground probability p_ground ((H, W) in [0, 1], ``SurfaceMap.p_ground``).
 
 Rule (conservative, documented in docs/surfaces.md):
@@ -69,7 +70,7 @@ def fuse_landing_maps(
     *,
     roughness_threshold_px: float = 1.0,
     roughness_scale_px: float = 0.25,
-    max_entropy: float = np.log(2.0),
+    max_entropy: float = 1.0,
     uncertainty_weight: float = 0.5,
     entropy_weight: float = 0.5,
     unsafe_belief: float = 0.5,
@@ -81,9 +82,9 @@ def fuse_landing_maps(
     ----------
     roughness : (H, W) ε̂ (px/frame) or None.
     ground_prob : (H, W) p_ground in [0, 1] or None.
-    entropy : scalar or (H, W) entropy of the appearance learner (nats), or None (= certain).
+    entropy : scalar or (H, W) entropy of the appearance learner (bits), or None (= certain).
     roughness_threshold_px, roughness_scale_px : the logistic of step 1.
-    max_entropy : H_max, the entropy of "no idea" (log of the number of classes; 2 → log 2).
+    max_entropy : H_max, the entropy of "no idea" in bits (log2 of the number of classes: 1 for two).
     uncertainty_weight : w_u in [0, 0.5].
     entropy_weight : w_h in [0, 1].
     unsafe_belief : belief at and above which a pixel is unsafe.
