@@ -108,7 +108,15 @@ class AutopilotProfile:
             )
 
     def default_streams(self) -> tuple[StreamRequest, ...]:
-        raise NotImplementedError
+        """What the vision loop needs from any autopilot (both firmwares send these on request)."""
+        return (
+            StreamRequest("ATTITUDE", 50.0),
+            StreamRequest("HIGHRES_IMU", 50.0, required=False, alternatives=("SCALED_IMU",)),
+            StreamRequest("LOCAL_POSITION_NED", 20.0),
+            StreamRequest("GLOBAL_POSITION_INT", 5.0),
+            StreamRequest("DISTANCE_SENSOR", 10.0, required=False),
+            StreamRequest("EXTENDED_SYS_STATE", 2.0),
+        )
 
     @staticmethod
     def msg_id(name: str) -> int:
@@ -155,13 +163,7 @@ class ArduPilotProfile(AutopilotProfile):
         self.abort_mode = abort_mode
 
     def default_streams(self):
-        return (
-            StreamRequest("ATTITUDE", 50.0),
-            StreamRequest("HIGHRES_IMU", 50.0, required=False, alternatives=("SCALED_IMU",)),
-            StreamRequest("LOCAL_POSITION_NED", 20.0),
-            StreamRequest("GLOBAL_POSITION_INT", 5.0),
-            StreamRequest("DISTANCE_SENSOR", 10.0, required=False),
-            StreamRequest("EXTENDED_SYS_STATE", 2.0),
+        return super().default_streams() + (
             # Copter reports its guided target here: the only confirmation SET_POSITION_TARGET gets.
             StreamRequest("POSITION_TARGET_LOCAL_NED", 4.0, required=False),
         )
@@ -200,16 +202,6 @@ class PX4Profile(AutopilotProfile):
     guided_mode = "AUTO.LOITER"  # DO_REPOSITION flies in Hold (AUTO.LOITER)
     precland_params: dict[str, float] = {}
     precland_params_need_reboot = False
-
-    def default_streams(self):
-        return (
-            StreamRequest("ATTITUDE", 50.0),
-            StreamRequest("HIGHRES_IMU", 50.0, required=False, alternatives=("SCALED_IMU",)),
-            StreamRequest("LOCAL_POSITION_NED", 20.0),
-            StreamRequest("GLOBAL_POSITION_INT", 5.0),
-            StreamRequest("DISTANCE_SENSOR", 10.0, required=False),
-            StreamRequest("EXTENDED_SYS_STATE", 2.0),
-        )
 
     def mode_name(self, base_mode, custom_mode):
         main = (custom_mode >> 16) & 0xFF

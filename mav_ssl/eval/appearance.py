@@ -42,6 +42,7 @@ import numpy as np
 
 from ..camera import CameraModel, camera_pose
 from ..progress import info, progress
+from .metrics import roc_auc
 
 COVER_MIN = 0.05          # hover truth: obstacle pixels in the central window above this fraction
 CENTRAL_WH = (160, 120)   # the paper's landing window of a 320 x 240 frame
@@ -125,17 +126,6 @@ def hover_flights(spots_ne, rng, *, height_m=HEIGHT_M, duration_s=HOVER_S, fps=F
 
     return [make_flight("hover", height_m=height_m, duration_s=duration_s, fps=fps, start_ne_m=tuple(s), rng=rng)
             for s in spots_ne]
-
-
-def _auc(labels, scores):
-    from sklearn.metrics import roc_auc_score
-
-    labels = np.asarray(labels, bool)
-    scores = np.asarray(scores, float)
-    ok = np.isfinite(scores)
-    if ok.sum() < 2 or labels[ok].all() or not labels[ok].any():
-        return None
-    return float(roc_auc_score(labels[ok], scores[ok]))
 
 
 def _nan_mean(x):
@@ -332,8 +322,8 @@ def run(args) -> dict:
     reg = S.regressor
     return {
         "nrmse_test": test.get("nrmse"),
-        "hover_auc": _auc(hover_lab, ha["central_hat"]),
-        "hover_auc_flow": _auc(hover_lab, ha["flow_valid_eps"]),
+        "hover_auc": roc_auc(hover_lab, ha["central_hat"]),
+        "hover_auc_flow": roc_auc(hover_lab, ha["flow_valid_eps"]),
         "hover_flow_valid_fraction": float(np.mean(np.isfinite(ha["flow_valid_eps"]))),
         "map_iou": inter / union if union else None,
         "nb_error_e1": test["nb_error"],

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..camera import CameraModel, camera_pose
 from ..progress import info, progress
+from .metrics import roc_auc
 
 HEIGHTS_M = (2.0, 4.0, 6.0, 8.0, 10.0)
 SPEEDS_M_S = (0.3, 1.0, 2.0, 3.0)
@@ -120,15 +121,6 @@ def run_flight(flight, renderer, camera: CameraModel, *, gyro_rad_s=None, model=
             )
         )
     return scores
-
-
-def _auc(labels, scores):
-    from sklearn.metrics import roc_auc_score
-
-    labels = np.asarray(labels, bool)
-    if labels.all() or not labels.any():
-        return None
-    return float(roc_auc_score(labels, scores))
 
 
 def _obstacle_flights(scenario, camera, height, speed, n, duration_s, fps, rng, make_flight):
@@ -247,7 +239,7 @@ def run(args) -> dict:
                 pooled_rel.append(s.roughness_rel)
                 pooled_cover.append((s.obstacle_cover, s.roughness_px))
         cond_out.append({
-            "height_m": h, "speed_m_s": v, "auc": _auc(lab, eps), "frames": len(scores), "valid": len(ok),
+            "height_m": h, "speed_m_s": v, "auc": roc_auc(lab, eps), "frames": len(scores), "valid": len(ok),
             "positives": int(np.sum(lab)), "measurable": int(np.sum(meas)),
             "ground_flow_px_median": float(np.median([s.ground_flow_px for s in scores])),
             "roughness_px_median_clear": float(np.median([e for e, l in zip(eps, lab) if not l])) if not all(lab) else None,
@@ -262,7 +254,7 @@ def run(args) -> dict:
         scatter_png(args.plot, [("clear (cover <= 5 %)", cover[cover <= COVER_MIN], eps[cover <= COVER_MIN]),
                                 ("obstacle (cover > 5 %)", cover[cover > COVER_MIN], eps[cover > COVER_MIN])],
                     xlabel="obstacle cover of the view (truth)", ylabel="roughness eps* (px/frame)",
-                    title=f"eval flow: measurable frames, ROC AUC {_auc(pooled_lab, pooled_eps):.3f}", log_y=True)
+                    title=f"eval flow: measurable frames, ROC AUC {roc_auc(pooled_lab, pooled_eps):.3f}", log_y=True)
         info(f"plot written to {args.plot}")
 
     # --- divergence on descents ------------------------------------------------------------------
@@ -305,8 +297,8 @@ def run(args) -> dict:
 
     n_frames_total = sum(len(s) for s in by_cond.values())
     result = {
-        "obstacle_auc": _auc(pooled_lab, pooled_eps),
-        "obstacle_auc_speed_independent": _auc(pooled_lab, pooled_rel),
+        "obstacle_auc": roc_auc(pooled_lab, pooled_eps),
+        "obstacle_auc_speed_independent": roc_auc(pooled_lab, pooled_rel),
         "obstacle_auc_frames": len(pooled_lab),
         "obstacle_auc_positives": int(np.sum(pooled_lab)),
         "obstacle_auc_by_condition": cond_out,
