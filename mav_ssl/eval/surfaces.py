@@ -76,6 +76,9 @@ class FramePair:
     R_ned_cam0, c_ned0, R_ned_cam1, c_ned1 : true camera poses.
     R_ned_cam1_odo, c_ned1_odo : frame 1's pose as the odometry/telemetry reports it.
     t0_s, t1_s : frame times.
+    north_deg0 : downward camera: direction of world north in frame 0 as the autopilot's attitude
+        gives it (true heading + N(0, 3°) heading error), to steer the Gabor bank; None for the
+        forward robot camera.
     """
 
     image0: np.ndarray
@@ -92,6 +95,11 @@ class FramePair:
     c_ned1_odo: np.ndarray
     t0_s: float
     t1_s: float
+    north_deg0: float | None = None
+
+
+#: heading error of the autopilot's attitude estimate (degrees, 1 σ): magnetometer/EKF yaw
+HEADING_ERROR_DEG = 3.0
 
 
 def _true_flow(res0, camera, R1, c1) -> np.ndarray:
@@ -149,6 +157,7 @@ def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
     """Render ``n`` frame pairs of a scenario's ``split`` ("train" or "test"); returns (camera, plane, pairs)."""
     from ..camera import camera_pose
     from ..sim.render import Renderer
+    from ..surfaces.features import north_in_image_deg
     from ..sim.scenario import load_scenario
 
     if split not in ("train", "test"):
@@ -160,6 +169,8 @@ def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
     else:
         camera = CameraModel.default()
     ren = Renderer(sc, camera, rng=rng)
+    # heading errors from their own stream, so that poses and sensor noise are those of before
+    rng_head = np.random.default_rng([seed, 0 if split == "train" else 1, sum(map(ord, scenario_name)), 3])
     pairs = []
     for k in range(n):
         for attempt in range(50):
@@ -173,8 +184,11 @@ def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
         R1, c1 = camera_pose(pose["p1"], pose["Rb1"], camera)
         R1o, c1o = camera_pose(pose["p1_odo"], pose["Rb1_odo"], camera)
         r1 = ren.render(R1, c1)
+        north = None
+        if pose["h"] is not None:  # downward camera
+            north = north_in_image_deg(R0) + rng_head.normal(0.0, HEADING_ERROR_DEG)
         pairs.append(FramePair(r0.image, r1.image, r0.gray, r1.gray, r0.obstacle_id == -1, _true_flow(r0, camera, R1, c1),
-                               R0, c0, R1, c1, R1o, c1o, k * 1.0, k * 1.0 + pose["dt"]))
+                               R0, c0, R1, c1, R1o, c1o, k * 1.0, k * 1.0 + pose["dt"], north))
     return camera, sc.ground_plane, pairs
 
 
@@ -262,8 +276,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     t1 = time.perf_counter()
     source = "odometry" if scenario_name == "corridor" else "flowfit"
     clf0 = SurfaceClassifier(WorldModel(), defaults)
-    fr_train = [clf0.describe(p.image0) for p in train]
-    fr_test = [clf0.describe(p.image0) for p in test]
+    fr_train = [clf0.describe(p.image0, p.north_deg0) for p in train]
+    fr_test = [clf0.describe(p.image0, p.north_deg0) for p in test]
     cues_train = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_train)]
     cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
     masks_train = [p.ground0 for p in train]
@@ -392,14 +406,14 @@ def measure_fps(pairs, camera, plane, clf, source: str, n: int = 10) -> dict:
     cv2.setNumThreads(1)
     sel = pairs[: max(1, min(n, len(pairs)))]
     with threadpool_limits(1):
-        clf.classify(sel[0].image0)  # warm-up (first-call allocations, imports)
+        clf.classify(sel[0].image0, north_deg=sel[0].north_deg0)  # warm-up (first-call allocations, imports)
         c0, w0 = time.thread_time(), time.perf_counter()
         for p in sel:
-            clf.classify(p.image0)
+            clf.classify(p.image0, north_deg=p.north_deg0)
         cpu, wall = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
         c0, w0 = time.thread_time(), time.perf_counter()
         for p in sel:
-            f = clf.describe(p.image0)
+            f = clf.describe(p.image0, p.north_deg0)
             cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source)
             clf.classify(frame=f, motion=cue)
         cpu_m, wall_m = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
@@ -493,7 +507,7 @@ def run(args) -> dict:
 
         params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf"]["beta"], edge_c=sel["mrf"]["edge_c"],
                                kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"])
-        frs = [SurfaceClassifier(WorldModel()).describe(p.image0) for p in tr]
+        frs = [SurfaceClassifier(WorldModel()).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})
         clf = SurfaceClassifier(wm, params)

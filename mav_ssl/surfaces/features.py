@@ -10,6 +10,14 @@ same as a DFT implementation and without its wrap-around at the borders.
 Feature units: colour channels are divided by 255; Gabor magnitudes m (grey levels) become
 ``log1p(m / 8)`` because texture energies are heavy-tailed and a Gaussian fits their log better.
 Both end up with within-region spreads of ~0.02–0.3, so one isotropic regulariser suits all.
+
+Steering (downward camera). A downward camera that yaws rotates the image of the ground about the
+principal point, so a bank with fixed image orientations sees one surface as different textures at
+different headings. The vehicle knows its heading, so the bank is steered: :meth:`GaborBank.steered`
+turns every orientation by the direction in which world north appears in the image
+(:func:`north_in_image_deg`); filter k then measures the ground's energy along the world direction
+k·45° from north whatever the heading. The forward corridor camera keeps the fixed bank (its view of
+the floor is a perspective one, not a rotation).
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["GaborBank", "pixel_features", "region_means", "region_gaussians", "N_COLOUR"]
+__all__ = ["GaborBank", "north_in_image_deg", "pixel_features", "region_means", "region_gaussians", "N_COLOUR"]
 
 N_COLOUR = 3
 
@@ -47,14 +55,21 @@ class GaborBank:
             raise ValueError(f"wavelengths_px must be non-empty and >= 2 px (Nyquist), got {self.wavelengths_px}")
         if len(self.orientations_deg) == 0:
             raise ValueError("orientations_deg must be non-empty")
-        # the 1-D kernels, once: (wavelength used, orientation, on the halved image?, kernels)
+        # the 1-D kernels, once: (on the halved image?, kernels), wavelength-major; all orientations
+        # of a wavelength in one vectorised step (a steered bank is built per frame)
         plan = []
         for lam in self.wavelengths_px:
             half = lam >= self.half_res_from_px
-            for th in self.orientations_deg:
-                lam_used = lam / 2.0 if half else lam
-                plan.append((half, self.kernels_1d(lam_used, th)))
+            plan.extend((half, k) for k in self._kernels_all(lam / 2.0 if half else lam, self.orientations_deg))
         object.__setattr__(self, "_plan", tuple(plan))
+
+    def steered(self, offset_deg: float) -> "GaborBank":
+        """The same bank with every orientation turned by ``offset_deg`` (degrees, image x toward y)."""
+        off = float(offset_deg)
+        if not np.isfinite(off):
+            raise ValueError(f"offset_deg must be finite, got {offset_deg}")
+        return GaborBank(self.wavelengths_px, tuple(float(t) + off for t in self.orientations_deg),
+                         self.sigma_per_wavelength, self.half_res_from_px)
 
     @property
     def n_filters(self) -> int:
@@ -72,6 +87,20 @@ class GaborBank:
         ky = 2 * np.pi * np.sin(th) / wavelength_px
         f = lambda a: a.astype(np.float32)  # noqa: E731
         return f(env * np.cos(kx * x)), f(env * np.sin(kx * x)), f(env * np.cos(ky * x)), f(env * np.sin(ky * x)), f(env)
+
+    def _kernels_all(self, wavelength_px: float, orientations_deg) -> list:
+        """:meth:`kernels_1d` for several orientations of one wavelength (same values, one numpy pass)."""
+        s = self.sigma_per_wavelength * wavelength_px
+        r = int(np.ceil(2.5 * s))
+        x = np.arange(-r, r + 1, dtype=np.float64)
+        env = np.exp(-(x**2) / (2 * s * s))
+        env /= env.sum()
+        th = np.radians(np.asarray(orientations_deg, dtype=np.float64))[:, None]
+        ax = (2 * np.pi / wavelength_px) * np.cos(th) * x
+        ay = (2 * np.pi / wavelength_px) * np.sin(th) * x
+        k = (np.stack([np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay)], 1) * env).astype(np.float32)
+        e32 = env.astype(np.float32)
+        return [(kk[0], kk[1], kk[2], kk[3], e32) for kk in k]
 
     @staticmethod
     def _pass(cache: dict, src: np.ndarray, src_key, axis: str, k: np.ndarray):
@@ -148,6 +177,25 @@ class GaborBank:
             else:
                 planes.append(self._magnitude(g, kern, cache, ("g", float(lam))))
         return planes
+
+
+def north_in_image_deg(R_ned_cam: np.ndarray) -> float:
+    """Direction (degrees from the image x axis toward y, OpenCV frame) in which world north appears.
+
+    The north axis is expressed in camera coordinates and its image-plane part taken; meaningful for
+    a camera that looks down (for a level forward camera north is the optical axis).
+
+    Parameters
+    ----------
+    R_ned_cam : (3, 3) camera attitude (maps camera to NED), e.g. from the autopilot's attitude.
+    """
+    R = np.asarray(R_ned_cam, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R_ned_cam must be 3x3, got {R.shape}")
+    n_cam = R.T @ np.array([1.0, 0.0, 0.0])
+    if np.hypot(n_cam[0], n_cam[1]) < 1e-6:
+        raise ValueError("north is along the optical axis: the camera does not look down")
+    return float(np.degrees(np.arctan2(n_cam[1], n_cam[0])))
 
 
 def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.ndarray:

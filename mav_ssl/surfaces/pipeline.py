@@ -165,9 +165,18 @@ def sobel_magnitude(gray: np.ndarray) -> np.ndarray:
     return cv2.magnitude(gx, gy) * 0.125
 
 
-def describe(image_bgr: np.ndarray, params: SurfaceParams | None = None, bank: GaborBank | None = None) -> RegionFrame:
-    """Superpixels, region graph, features, region means and edge strengths of one BGR image."""
+def describe(image_bgr: np.ndarray, params: SurfaceParams | None = None, bank: GaborBank | None = None,
+             north_deg: float | None = None) -> RegionFrame:
+    """Superpixels, region graph, features, region means and edge strengths of one BGR image.
+
+    ``north_deg``: for a downward camera, the direction of world north in the image
+    (``features.north_in_image_deg`` of the camera attitude); the Gabor bank is then steered by it
+    so that its orientations are fixed on the ground (None: the bank as given, image-fixed).
+    """
     p = params or SurfaceParams()
+    bank = bank or GaborBank()
+    if north_deg is not None:
+        bank = bank.steered(north_deg)
     img = np.asarray(image_bgr)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
@@ -215,8 +224,9 @@ class SurfaceClassifier:
         self.params = params or SurfaceParams()
         self.bank = bank or GaborBank()
 
-    def describe(self, image_bgr: np.ndarray) -> RegionFrame:
-        return describe(image_bgr, self.params, self.bank)
+    def describe(self, image_bgr: np.ndarray, north_deg: float | None = None) -> RegionFrame:
+        """:func:`describe` with this classifier's parameters and bank (steered by ``north_deg`` if given)."""
+        return describe(image_bgr, self.params, self.bank, north_deg)
 
     def problem(self, frame: RegionFrame, motion: MotionCue | None = None, cls: Classification | None = None):
         """(MRFProblem, λ, π) for a frame and an optional motion cue (``cls``: the world model's
@@ -233,6 +243,7 @@ class SurfaceClassifier:
         mrf: bool = True,
         solver: str = "graphcut",
         rng=None,
+        north_deg: float | None = None,
     ) -> SurfaceMap:
         """Classify one frame (give the image, or a ``frame`` from :meth:`describe`).
 
@@ -241,6 +252,8 @@ class SurfaceClassifier:
         motion : the frame's motion cue (None: appearance only; an invalid cue is ignored).
         mrf : False gives the world model's nearest-Gaussian labels λ_i alone.
         solver : "graphcut" (exact) or "gibbs" (annealed sampler, seeded by ``rng``).
+        north_deg : downward camera: direction of north in the image, to steer the Gabor bank
+            (see :func:`describe`); ignored when ``frame`` is given.
         """
         if solver not in ("graphcut", "gibbs"):
             raise ValueError(f"solver must be 'graphcut' or 'gibbs', got {solver!r}")
@@ -249,7 +262,7 @@ class SurfaceClassifier:
         if frame is None:
             if image_bgr is None:
                 raise ValueError("classify needs image_bgr or frame")
-            frame = self.describe(image_bgr)
+            frame = self.describe(image_bgr, north_deg)
             t["describe"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         prob, lam, pi = self.problem(frame, motion)

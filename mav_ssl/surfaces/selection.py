@@ -107,13 +107,19 @@ def _J(preds, masks) -> float:
     return summarise([image_counts(p, m) for p, m in zip(preds, masks)])["J"]
 
 
-def _folds(n: int, k: int) -> list[list[int]]:
+def _folds(n: int, k: int, fold_of=None) -> list[list[int]]:
+    """Image indices per fold: interleaved (image i in fold i mod k), or by ``fold_of`` (one label per image)."""
+    if fold_of is not None:
+        f = np.asarray(fold_of)
+        if f.shape != (n,):
+            raise ValueError(f"fold_of must have one entry per image ({n}), got shape {f.shape}")
+        return [list(np.flatnonzero(f == v)) for v in np.unique(f)]
     k = max(1, min(k, n))
     return [list(range(j, n, k)) for j in range(k)]
 
 
 def held_out_classifications(frames, masks, radii, model_kw: dict | None = None, n_folds: int = 3, labelled=None,
-                             caps=(64,)):
+                             caps=(64,), fold_of=None):
     """World-model classifications of every training image by a model fitted on the other folds.
 
     Parameters
@@ -122,6 +128,7 @@ def held_out_classifications(frames, masks, radii, model_kw: dict | None = None,
     radii : merge radii R to try; caps : ``max_per_label`` values to try (one D-Fusion per R and
         fold, pruned to each cap: pruning is D-Fusion's last step).
     labelled : optional precomputed ``labelled_gaussians`` of every frame.
+    fold_of : optional fold label per image (e.g. spatial blocks); default ``n_folds`` interleaved folds.
 
     Returns
     -------
@@ -131,7 +138,7 @@ def held_out_classifications(frames, masks, radii, model_kw: dict | None = None,
     frames, masks = list(frames), list(masks)
     model_kw = {k: v for k, v in (model_kw or {}).items() if k not in ("merge_radius", "max_per_label")}
     labelled = labelled or [labelled_gaussians(f, m) for f, m in zip(frames, masks)]
-    folds = _folds(len(frames), n_folds)
+    folds = _folds(len(frames), n_folds, fold_of)
     caps = sorted({int(c) for c in caps})
     out = {(float(R), c): [None] * len(frames) for R in radii for c in caps}
     for R in radii:
@@ -156,7 +163,7 @@ def _mrf_mask(frame: RegionFrame, cls, params: SurfaceParams, motion=None) -> np
 
 def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64,), weightings=("area",), betas=BETAS, edge_cs=EDGE_CS,
                       kappas_obstacle=KAPPAS_OBSTACLE, kappas_ground=KAPPAS_GROUND, params: SurfaceParams | None = None,
-                      model_kw: dict | None = None, n_folds: int = 3, labelled=None) -> Selection:
+                      model_kw: dict | None = None, n_folds: int = 3, labelled=None, fold_of=None) -> Selection:
     """Choose R (world model; MRF), β, c and the motion weights by cross-validated J on training images.
 
     Parameters
@@ -167,6 +174,8 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     radii, caps, weightings, betas, edge_cs, kappas_obstacle, kappas_ground : candidate grids
         (caps: the world model's ``max_per_label``; weightings: SurfaceParams.weighting).
     params : the other parameters (default SurfaceParams()).
+    n_folds, fold_of : the folds (see :func:`held_out_classifications`): ``fold_of`` gives each image's
+        fold (spatially blocked folds), else ``n_folds`` interleaved ones.
     """
     frames, masks = list(frames), list(masks)
     if not frames or len(frames) != len(masks):
@@ -174,7 +183,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     if not (len(radii) and len(betas) and len(edge_cs)):
         raise ValueError("radii, betas and edge_cs must be non-empty")
     p0 = params or SurfaceParams()
-    held = held_out_classifications(frames, masks, radii, model_kw, n_folds, labelled, caps)
+    held = held_out_classifications(frames, masks, radii, model_kw, n_folds, labelled, caps, fold_of)
 
     # 1. world model alone: (R, cap); ties → larger R, then fewer Gaussians
     s_wm = {key: _J([_wm_mask(f, c) for f, c in zip(frames, cls)], masks) for key, cls in held.items()}

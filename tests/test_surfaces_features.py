@@ -1,0 +1,63 @@
+"""Steered Gabor bank: a downward camera's features do not change when it yaws (renderer truth)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mav_ssl.camera import CameraModel, camera_pose
+from mav_ssl.geometry import euler_to_R
+from mav_ssl.surfaces.features import GaborBank, north_in_image_deg, pixel_features
+
+TEX = Path(__file__).resolve().parents[1] / "mav_ssl" / "sim" / "data" / "textures"
+
+
+def test_north_in_image_closed_form():
+    # default camera: looking down, image top toward the nose; yawing right by psi turns north
+    # toward the image's upper left: direction (-sin psi, -cos psi) in (x right, y down)
+    cam = CameraModel.default()
+    for psi in (0.0, 30.0, 90.0, -120.0, 200.0):
+        R, _ = camera_pose(np.zeros(3), euler_to_R(0.0, 0.0, np.radians(psi)), cam)
+        got = north_in_image_deg(R)
+        want = np.degrees(np.arctan2(-np.cos(np.radians(psi)), -np.sin(np.radians(psi))))
+        assert abs((got - want + 180) % 360 - 180) < 1e-9
+    with pytest.raises(ValueError):
+        north_in_image_deg(np.array([[0.0, 0, 1], [1, 0, 0], [0, 1, 0]]))  # camera z = north: a level forward camera
+
+
+def test_steered_bank_equals_a_bank_built_with_turned_orientations():
+    b = GaborBank().steered(17.0)
+    ref = GaborBank(orientations_deg=(17.0, 62.0, 107.0, 152.0))
+    g = np.random.default_rng(0).uniform(0, 255, (40, 48)).astype(np.float32)
+    for x, y in zip(b.magnitude_planes(g), ref.magnitude_planes(g)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-4)  # 17 + 45 k in float: last-bit kernel differences
+
+
+def _render(tmp_path, yaw_deg, height_m=5.0):
+    from mav_ssl.sim.render import Renderer
+    from mav_ssl.sim.scenario import load_scenario
+
+    toml = tmp_path / "flat.toml"
+    toml.write_text(f'name = "flat"\n[ground]\ntexture = "{TEX / "brick.png"}"\nscale_m_px = 0.006\n'
+                    "[lighting]\nnoise_std = 0.0\n")
+    cam = CameraModel.default()
+    R, c = camera_pose(np.array([0.3, -0.2, -height_m]), euler_to_R(0.0, 0.0, np.radians(yaw_deg)), cam)
+    return Renderer(load_scenario(toml), cam).render(R, c).image, R
+
+
+def test_steered_features_do_not_change_with_yaw(tmp_path):
+    # the same ground from the same point at two headings: the image is rotated about the principal
+    # point, so the mean features over a central disc must agree once the bank is steered
+    yy, xx = np.mgrid[0:240, 0:320]
+    disc = (xx - 159.5) ** 2 + (yy - 119.5) ** 2 < 70**2
+    feats = {}
+    for yaw in (0.0, 37.0):
+        img, R = _render(tmp_path, yaw)
+        feats[yaw] = (pixel_features(img, GaborBank().steered(north_in_image_deg(R)))[disc].mean(0),
+                      pixel_features(img, GaborBank())[disc].mean(0))
+    tex_s = [f[0][3:] for f in feats.values()]
+    tex_f = [f[1][3:] for f in feats.values()]
+    err_steered = np.abs(tex_s[0] - tex_s[1]).max()
+    err_fixed = np.abs(tex_f[0] - tex_f[1]).max()
+    spread = np.ptp(tex_s[0])  # how much the features differ between filters of one image
+    assert err_steered < 0.05 * spread, (err_steered, spread)
+    assert err_fixed > 4 * err_steered  # the oriented texture does change under a fixed bank
