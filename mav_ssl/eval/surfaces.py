@@ -290,7 +290,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     G = GaussianSet.concat([g for g, _ in labelled])
     L = np.concatenate([lab for _, lab in labelled])
     wm = WorldModel(merge_radius=sel.radius, max_per_label=sel.max_per_label).fit(G, L)
-    clf = SurfaceClassifier(wm, sel.params)
+    clf = SurfaceClassifier(wm, sel.params, motion_model=sel.motion_model)
     k_a = max(1, min(n_anneal, len(fr_train)))
     probs_a, starts_a = [], []
     for f in fr_train[:k_a]:
@@ -299,7 +299,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         starts_a.append(np.where(lam != 0, lam, -1))
     sched, anneal_table = select_annealing(probs_a, starts_a, schedules or SCHEDULES, rng=[seed, 7])
     params = replace(sel.params, gibbs_t_start=float(sched[0]), gibbs_t_end=float(sched[1]), gibbs_sweeps=int(sched[2]))
-    clf = SurfaceClassifier(wm, params)
+    clf = SurfaceClassifier(wm, params, motion_model=sel.motion_model)
     t["selection"] = time.perf_counter() - t1
 
     # -- figures -----------------------------------------------------------------------------
@@ -311,6 +311,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
                             "n_gaussians": wm.n_gaussians, "cv_J": sel.cv_J["world_model"]},
             "mrf": {"weighting": params.weighting, "beta": params.beta, "edge_c": params.edge_c, "cv_J": sel.cv_J["mrf"]},
             "mrf_motion": {"kappa_ground": params.kappa_ground, "kappa_obstacle": params.kappa_obstacle,
+                           "kappa_motion": params.kappa_motion,
+                           "motion_log_ratio": None if sel.motion_model is None else np.round(sel.motion_model.log_ratio_, 3).tolist(),
                            "cv_J": sel.cv_J.get("mrf_motion")},
             "gibbs": {"t_start": params.gibbs_t_start, "t_end": params.gibbs_t_end, "sweeps": params.gibbs_sweeps,
                       "mean_relative_excess_on_training": anneal_table},
@@ -506,12 +508,17 @@ def run(args) -> dict:
         from ..surfaces.pipeline import fit_world_model
 
         params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf"]["beta"], edge_c=sel["mrf"]["edge_c"],
-                               kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"])
+                               kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
+                               kappa_motion=sel["mrf_motion"]["kappa_motion"])
         frs = [SurfaceClassifier(WorldModel()).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})
-        clf = SurfaceClassifier(wm, params)
         source = "odometry" if name == "corridor" else "flowfit"
+        from ..surfaces.motion_model import MotionLikelihood
+
+        cues_t = [motion_for_pair(p, cam_t, plane, f.superpixels.labels, f.superpixels.n, source)[0] for p, f in zip(tr, frs)]
+        mm = MotionLikelihood().fit_frames(frs, [p.ground0 for p in tr], cues_t) if any(c.valid for c in cues_t) else None
+        clf = SurfaceClassifier(wm, params, motion_model=mm)
         sp = measure_fps(pairs, camera, plane, clf, source, n=n_fps)
     sp["scenario"] = name
     sp["n_gaussians"] = wm.n_gaussians

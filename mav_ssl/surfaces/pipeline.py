@@ -49,6 +49,9 @@ class SurfaceParams:
     edge_c : c of ω = exp(-c u) [1 / (grey levels / px)].
     kappa_ground : weight of the motion agreement ζ' in the field (energy units).
     kappa_obstacle : weight of the motion disagreement o in the field (energy units).
+    kappa_motion : weight of the learnt motion log-likelihood ratio L_i (``motion_model``): the
+        field gets ``kappa_motion * L_i / 2`` (used only with a fitted MotionLikelihood; the
+        κ_g, κ_o terms are the alternative for a classifier without labelled motion data).
     confidence_cap : π_i is clipped to this (energy units): one very distant Gaussian must not
         make a superpixel immune to its neighbours.
     prob_temperature : T_p of the ground probability.
@@ -71,6 +74,7 @@ class SurfaceParams:
     edge_c: float = 0.1
     kappa_ground: float = 0.0
     kappa_obstacle: float = 4.0
+    kappa_motion: float = 0.0
     confidence_cap: float = 20.0
     prob_temperature: float = 1.0
     weighting: str = "area"
@@ -131,7 +135,8 @@ class SurfaceMap:
     reason: str = ""
 
 
-def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, motion: MotionCue | None = None) -> MRFProblem:
+def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, motion: MotionCue | None = None,
+                motion_model=None) -> MRFProblem:
     """The MRF of one frame: field ``h_i = π_i λ_i (+ motion terms)``, weights ``β exp(-c u_ij)``.
 
     Parameters
@@ -140,6 +145,8 @@ def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, 
     cls : the world model's classification of ``frame.means`` (λ_i, π_i).
     params : β, c, κ, the confidence cap and the weighting.
     motion : the frame's motion cue, or None (an invalid cue is ignored).
+    motion_model : optional fitted ``motion_model.MotionLikelihood``; with ``params.kappa_motion``
+        > 0 its log ratio L_i enters as ``kappa_motion * L_i / 2``.
     """
     p = params
     pi = np.minimum(cls.confidence, p.confidence_cap)
@@ -147,6 +154,8 @@ def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, 
     if motion is not None and motion.valid:
         o = np.maximum(motion.inconsistent - p.min_inconsistency, 0.0) / (1.0 - p.min_inconsistency)
         h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * o
+        if p.kappa_motion and motion_model is not None:
+            h = h + 0.5 * p.kappa_motion * motion_model.log_ratio(motion.agreement, motion.inconsistent)
     w = p.beta * np.exp(-p.edge_c * frame.edge_strength)
     if p.weighting == "area":
         h = h * (frame.counts / max(frame.counts.mean(), 1.0))
@@ -217,12 +226,16 @@ class SurfaceClassifier:
     world_model : a fitted (or empty, for self-supervision from nothing) :class:`WorldModel`.
     params : :class:`SurfaceParams`.
     bank : Gabor bank (default: the paper's 5 frequencies × 4 orientations).
+    motion_model : optional fitted ``motion_model.MotionLikelihood`` (used with
+        ``params.kappa_motion`` > 0).
     """
 
-    def __init__(self, world_model: WorldModel, params: SurfaceParams | None = None, bank: GaborBank | None = None):
+    def __init__(self, world_model: WorldModel, params: SurfaceParams | None = None, bank: GaborBank | None = None,
+                 motion_model=None):
         self.world_model = world_model
         self.params = params or SurfaceParams()
         self.bank = bank or GaborBank()
+        self.motion_model = motion_model
 
     def describe(self, image_bgr: np.ndarray, north_deg: float | None = None) -> RegionFrame:
         """:func:`describe` with this classifier's parameters and bank (steered by ``north_deg`` if given)."""
@@ -232,7 +245,7 @@ class SurfaceClassifier:
         """(MRFProblem, λ, π) for a frame and an optional motion cue (``cls``: the world model's
         classification of the frame's regions, if already computed)."""
         cls = self.world_model.classify(frame.means) if cls is None else cls
-        return mrf_problem(frame, cls, self.params, motion), cls.label, np.minimum(cls.confidence, self.params.confidence_cap)
+        return mrf_problem(frame, cls, self.params, motion, self.motion_model), cls.label, np.minimum(cls.confidence, self.params.confidence_cap)
 
     def classify(
         self,

@@ -7,8 +7,10 @@ What is chosen, and by what, in this order (each step on top of the previous one
    model, so "mrf vs world_model" measures what the MRF adds and nothing else;
 2. the MRF's coupling weight β, edge constant c (paper eq. 7) and weighting (the paper's one vote
    per superpixel, or area-weighted), by the J of the graph-cut result;
-3. the weights of the motion cue in the field, κ_g (agreement) and κ_o (textured disagreement),
-   with the MRF's parameters fixed (κ = 0 is the appearance-only MRF, so it is a candidate);
+3. how the motion cue enters the field, with the MRF's parameters fixed (κ = 0 is the
+   appearance-only MRF, so it is a candidate): fixed weights κ_g (agreement) and κ_o (textured
+   disagreement), or κ_m times the log-likelihood ratio of (ζ', o) learnt from the labelled
+   regions (:mod:`motion_model`; in the CV it is fitted on the other folds, like the world model);
 * the Gibbs sampler's annealing schedule, by the energy it reaches relative to the exact minimum
   (the sampler is an optimiser of the same energy; what it should be judged on is the energy).
 
@@ -28,12 +30,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .gaussians import GaussianSet
+from .motion_model import MotionLikelihood
 from .mrf import energy, gibbs_anneal, solve_graphcut
 from .pipeline import RegionFrame, SurfaceParams, labelled_gaussians, mrf_problem
 from .world_model import GROUND, OBSTACLE, WorldModel
 
 __all__ = ["TIE_J", "Selection", "image_counts", "summarise", "held_out_classifications", "select_parameters",
-           "select_annealing", "BETAS", "EDGE_CS", "KAPPAS_OBSTACLE", "KAPPAS_GROUND", "SCHEDULES"]
+           "select_annealing", "BETAS", "EDGE_CS", "KAPPAS_OBSTACLE", "KAPPAS_GROUND", "KAPPAS_MOTION", "SCHEDULES"]
 
 #: J differences below this are ties (see the module notes)
 TIE_J = 1e-3
@@ -42,6 +45,7 @@ BETAS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 EDGE_CS = (0.0, 0.025, 0.05, 0.1, 0.2)
 KAPPAS_OBSTACLE = (0.0, 1.0, 2.0, 4.0, 8.0, 16.0)
 KAPPAS_GROUND = (0.0, 1.0)
+KAPPAS_MOTION = (0.25, 0.5, 1.0, 2.0, 4.0)
 #: (t_start, t_end, sweeps) candidates of the Gibbs annealing
 SCHEDULES = ((0.5, 0.02, 60), (1.0, 0.02, 60), (2.0, 0.02, 60), (4.0, 0.02, 60), (8.0, 0.02, 60))
 
@@ -58,6 +62,8 @@ class Selection:
     scores : JSON-able {"world_model": {"R,max_per_label": J}, "mrf": {"weighting,beta,c": J},
         "mrf_motion": {"kappa_ground,kappa_obstacle": J}}.
     cv_J : {method: J of the chosen candidate}.
+    motion_model : MotionLikelihood fitted on all the training images' valid motion cues (None
+        without motion cues); used when ``params.kappa_motion`` > 0.
     """
 
     radius: float
@@ -65,6 +71,7 @@ class Selection:
     params: SurfaceParams
     scores: dict
     cv_J: dict
+    motion_model: MotionLikelihood | None = None
 
 
 def image_counts(pred: np.ndarray, truth: np.ndarray) -> tuple[int, int, int, int]:
@@ -157,12 +164,13 @@ def _wm_mask(frame: RegionFrame, cls) -> np.ndarray:
     return (np.where(cls.label != 0, cls.label, OBSTACLE) == GROUND)[frame.superpixels.labels]
 
 
-def _mrf_mask(frame: RegionFrame, cls, params: SurfaceParams, motion=None) -> np.ndarray:
-    return (solve_graphcut(mrf_problem(frame, cls, params, motion)) == GROUND)[frame.superpixels.labels]
+def _mrf_mask(frame: RegionFrame, cls, params: SurfaceParams, motion=None, motion_model=None) -> np.ndarray:
+    return (solve_graphcut(mrf_problem(frame, cls, params, motion, motion_model)) == GROUND)[frame.superpixels.labels]
 
 
 def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64,), weightings=("area",), betas=BETAS, edge_cs=EDGE_CS,
-                      kappas_obstacle=KAPPAS_OBSTACLE, kappas_ground=KAPPAS_GROUND, params: SurfaceParams | None = None,
+                      kappas_obstacle=KAPPAS_OBSTACLE, kappas_ground=KAPPAS_GROUND, kappas_motion=KAPPAS_MOTION,
+                      params: SurfaceParams | None = None,
                       model_kw: dict | None = None, n_folds: int = 3, labelled=None, fold_of=None) -> Selection:
     """Choose R (world model; MRF), β, c and the motion weights by cross-validated J on training images.
 
@@ -171,8 +179,9 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     frames, masks : labelled training images (RegionFrame, (H, W) bool ground truth).
     motions : optional matching MotionCue per frame (None entries or invalid cues: no motion term);
         without them κ is not chosen and keeps the value in ``params``.
-    radii, caps, weightings, betas, edge_cs, kappas_obstacle, kappas_ground : candidate grids
-        (caps: the world model's ``max_per_label``; weightings: SurfaceParams.weighting).
+    radii, caps, weightings, betas, edge_cs, kappas_obstacle, kappas_ground, kappas_motion : candidate
+        grids (caps: the world model's ``max_per_label``; weightings: SurfaceParams.weighting;
+        kappas_motion: weights of the learnt motion log-likelihood ratio, empty to leave it out).
     params : the other parameters (default SurfaceParams()).
     n_folds, fold_of : the folds (see :func:`held_out_classifications`): ``fold_of`` gives each image's
         fold (spatially blocked folds), else ``n_folds`` interleaved ones.
@@ -202,6 +211,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
 
     # 3. the motion weights, with everything else fixed
     s_mot = {}
+    motion_model = None
     cv = {"world_model": s_wm[(R_wm, cap_wm)], "mrf": s_mrf[(wt_m, b_m, c_m)]}
     if motions is not None:
         motions = list(motions)
@@ -211,15 +221,34 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
             for kg in kappas_ground:
                 p = replace(p_m, kappa_ground=float(kg), kappa_obstacle=float(ko))
                 s_mot[(float(kg), float(ko))] = _J([_mrf_mask(f, k, p, m) for f, k, m in zip(frames, cls_best, motions)], masks)
-        kg, ko = _best(s_mot)
-        p_m = replace(p_m, kappa_ground=kg, kappa_obstacle=ko)
-        cv["mrf_motion"] = s_mot[(kg, ko)]
+        # the learnt log-likelihood ratio: per fold, fitted on the other folds' labelled regions
+        folds = _folds(len(frames), n_folds, fold_of)
+        fold_models = [None] * len(frames)
+        for j, held_idx in enumerate(folds):
+            rest = [i for f in folds[:j] + folds[j + 1:] for i in f] or held_idx
+            if any(motions[i] is not None and motions[i].valid for i in rest):
+                mm = MotionLikelihood().fit_frames([frames[i] for i in rest], [masks[i] for i in rest], [motions[i] for i in rest])
+                for i in held_idx:
+                    fold_models[i] = mm
+        for km in (kappas_motion if any(m is not None for m in fold_models) else ()):
+            p = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=float(km))
+            s_mot[("llr", float(km))] = _J([_mrf_mask(f, k, p, m, mm) for f, k, m, mm in zip(frames, cls_best, motions, fold_models)],
+                                           masks)
+        best = _best(s_mot)
+        if best[0] == "llr":
+            p_m = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=best[1])
+        else:
+            p_m = replace(p_m, kappa_ground=best[0], kappa_obstacle=best[1], kappa_motion=0.0)
+        cv["mrf_motion"] = s_mot[best]
+        if any(m is not None and m.valid for m in motions):
+            motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
     scores = {
         "world_model": {f"R={R:g},max_per_label={cap}": v for (R, cap), v in s_wm.items()},
         "mrf": {f"weighting={wt},beta={b:g},c={c:g}": v for (wt, b, c), v in s_mrf.items()},
-        "mrf_motion": {f"kappa_ground={kg:g},kappa_obstacle={ko:g}": v for (kg, ko), v in s_mot.items()},
+        "mrf_motion": {(f"kappa_motion={k[1]:g}" if k[0] == "llr" else f"kappa_ground={k[0]:g},kappa_obstacle={k[1]:g}"): v
+                       for k, v in s_mot.items()},
     }
-    return Selection(radius=float(R_wm), max_per_label=int(cap_wm), params=p_m, scores=scores, cv_J=cv)
+    return Selection(radius=float(R_wm), max_per_label=int(cap_wm), params=p_m, scores=scores, cv_J=cv, motion_model=motion_model)
 
 
 def select_annealing(problems, starts, schedules=SCHEDULES, rng=None):
