@@ -53,6 +53,27 @@ def test_held_out_classification_never_uses_the_image_itself():
     assert one[(1.0, 64)][0].d_ground.min() < 1e-6  # one fold: the documented resubstitution
 
 
+def test_blocked_folds_keep_fold_mates_out_of_each_others_models():
+    """Images 2j and 2j+1 show the same thing (e.g. neighbouring views of one place): interleaved
+    folds put them in different folds, so each is classified by a model that has seen the other;
+    folds given by ``fold_of`` (spatial blocks) keep them together."""
+    rng = np.random.default_rng(21)
+    d, n_img = 3, 6
+    frames, labelled = [], []
+    for i in range(n_img):
+        means = rng.normal(size=(2, d)) * 0.1 + 10 * (i // 2)
+        cov = np.broadcast_to(0.01 * np.eye(d), (2, d, d)).copy()
+        labelled.append((GaussianSet(np.full(2, 500.0), means, cov), np.array([GROUND, OBSTACLE], np.int8)))
+        frames.append(SimpleNamespace(means=means))
+    near = lambda held: [min(c.d_ground.min(), c.d_obstacle.min()) for c in held[(1.0, 64)]]  # noqa: E731
+    inter = near(held_out_classifications(frames, [None] * n_img, radii=(1.0,), n_folds=3, labelled=labelled))
+    blocked = near(held_out_classifications(frames, [None] * n_img, radii=(1.0,), labelled=labelled, fold_of=[0, 0, 1, 1, 2, 2]))
+    # fold-mates differ by ~0.14 (1.4 σ), other places by ~17 (σ = 0.1): ~2 vs ~170 Mahalanobis
+    assert max(inter) < 10.0 and min(blocked) > 100.0
+    with pytest.raises(ValueError):
+        held_out_classifications(frames, [None] * n_img, radii=(1.0,), labelled=labelled, fold_of=[0, 1])
+
+
 def test_eval_surfaces_quick_end_to_end():
     """The CLI runs the quick suite and its JSON has the structure the report relies on: every
     method's rates on both splits, J = TPR - FPR, the graph cut at or below the Gibbs sampler on
