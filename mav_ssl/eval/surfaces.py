@@ -290,7 +290,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     G = GaussianSet.concat([g for g, _ in labelled])
     L = np.concatenate([lab for _, lab in labelled])
     wm = WorldModel(merge_radius=sel.radius, max_per_label=sel.max_per_label).fit(G, L)
-    clf = SurfaceClassifier(wm, sel.params, motion_model=sel.motion_model)
+    clf = SurfaceClassifier(wm, sel.mrf_params)
     k_a = max(1, min(n_anneal, len(fr_train)))
     probs_a, starts_a = [], []
     for f in fr_train[:k_a]:
@@ -298,8 +298,10 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         probs_a.append(prob)
         starts_a.append(np.where(lam != 0, lam, -1))
     sched, anneal_table = select_annealing(probs_a, starts_a, schedules or SCHEDULES, rng=[seed, 7])
-    params = replace(sel.params, gibbs_t_start=float(sched[0]), gibbs_t_end=float(sched[1]), gibbs_sweeps=int(sched[2]))
-    clf = SurfaceClassifier(wm, params, motion_model=sel.motion_model)
+    params = replace(sel.mrf_params, gibbs_t_start=float(sched[0]), gibbs_t_end=float(sched[1]), gibbs_sweeps=int(sched[2]))
+    clf = SurfaceClassifier(wm, params)  # the appearance MRF (mrf, mrf_gibbs)
+    params_m = sel.params  # with the motion terms (and the β chosen with them)
+    clf_m = SurfaceClassifier(wm, params_m, motion_model=sel.motion_model)
     t["selection"] = time.perf_counter() - t1
 
     # -- figures -----------------------------------------------------------------------------
@@ -310,8 +312,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
             "world_model": {"merge_radius": sel.radius, "max_per_label": sel.max_per_label,
                             "n_gaussians": wm.n_gaussians, "cv_J": sel.cv_J["world_model"]},
             "mrf": {"weighting": params.weighting, "beta": params.beta, "edge_c": params.edge_c, "cv_J": sel.cv_J["mrf"]},
-            "mrf_motion": {"kappa_ground": params.kappa_ground, "kappa_obstacle": params.kappa_obstacle,
-                           "kappa_motion": params.kappa_motion,
+            "mrf_motion": {"kappa_ground": params_m.kappa_ground, "kappa_obstacle": params_m.kappa_obstacle,
+                           "kappa_motion": params_m.kappa_motion, "beta": params_m.beta,
                            "motion_log_ratio": None if sel.motion_model is None else np.round(sel.motion_model.log_ratio_, 3).tolist(),
                            "cv_J": sel.cv_J.get("mrf_motion")},
             "gibbs": {"t_start": params.gibbs_t_start, "t_end": params.gibbs_t_end, "sweeps": params.gibbs_sweeps,
@@ -333,7 +335,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
             rows["world_model"].append(image_counts(clf.classify(frame=f, mrf=False).ground_mask, p.ground0))
             rows["mrf"].append(image_counts(r_mrf.ground_mask, p.ground0))
             rows["mrf_gibbs"].append(image_counts(r_gibbs.ground_mask, p.ground0))
-            rows["mrf_motion"].append(image_counts(clf.classify(frame=f, motion=cue).ground_mask, p.ground0))
+            rows["mrf_motion"].append(image_counts(clf_m.classify(frame=f, motion=cue).ground_mask, p.ground0))
         for m, c in rows.items():
             out["methods"].setdefault(m, {})[split] = summarise(c)
     t["classify"] = time.perf_counter() - t1
@@ -507,7 +509,7 @@ def run(args) -> dict:
         cam_t, _, tr = make_pairs(name, "train", 4 if quick else 8, seeds[0])
         from ..surfaces.pipeline import fit_world_model
 
-        params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf"]["beta"], edge_c=sel["mrf"]["edge_c"],
+        params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"], edge_c=sel["mrf"]["edge_c"],
                                kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
                                kappa_motion=sel["mrf_motion"]["kappa_motion"])
         frs = [SurfaceClassifier(WorldModel()).describe(p.image0, p.north_deg0) for p in tr]

@@ -64,6 +64,8 @@ class Selection:
     cv_J : {method: J of the chosen candidate}.
     motion_model : MotionLikelihood fitted on all the training images' valid motion cues (None
         without motion cues); used when ``params.kappa_motion`` > 0.
+    mrf_params : the appearance MRF's parameters (step 2; ``params`` may have another β, chosen
+        with the motion terms).
     """
 
     radius: float
@@ -72,6 +74,7 @@ class Selection:
     scores: dict
     cv_J: dict
     motion_model: MotionLikelihood | None = None
+    mrf_params: SurfaceParams | None = None
 
 
 def image_counts(pred: np.ndarray, truth: np.ndarray) -> tuple[int, int, int, int]:
@@ -170,7 +173,7 @@ def _mrf_mask(frame: RegionFrame, cls, params: SurfaceParams, motion=None, motio
 
 def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64,), weightings=("area",), betas=BETAS, edge_cs=EDGE_CS,
                       kappas_obstacle=KAPPAS_OBSTACLE, kappas_ground=KAPPAS_GROUND, kappas_motion=KAPPAS_MOTION,
-                      params: SurfaceParams | None = None,
+                      joint_beta: bool = True, params: SurfaceParams | None = None,
                       model_kw: dict | None = None, n_folds: int = 3, labelled=None, fold_of=None) -> Selection:
     """Choose R (world model; MRF), β, c and the motion weights by cross-validated J on training images.
 
@@ -182,6 +185,8 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     radii, caps, weightings, betas, edge_cs, kappas_obstacle, kappas_ground, kappas_motion : candidate
         grids (caps: the world model's ``max_per_label``; weightings: SurfaceParams.weighting;
         kappas_motion: weights of the learnt motion log-likelihood ratio, empty to leave it out).
+    joint_beta : with the motion terms, choose β again (over ``betas``) jointly with their weights;
+        False keeps the appearance MRF's β.
     params : the other parameters (default SurfaceParams()).
     n_folds, fold_of : the folds (see :func:`held_out_classifications`): ``fold_of`` gives each image's
         fold (spatially blocked folds), else ``n_folds`` interleaved ones.
@@ -217,10 +222,14 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
         motions = list(motions)
         if len(motions) != len(frames):
             raise ValueError(f"got {len(motions)} motion cues for {len(frames)} frames")
+        # β again with the motion term: the smoothing that suits a field depends on how strong and
+        # how reliable the field is (the MRF's own β is the first candidate, so ties keep it)
+        mbetas = [b_m] + [float(b) for b in (betas if joint_beta else ()) if float(b) != b_m]
         for ko in kappas_obstacle:
             for kg in kappas_ground:
-                p = replace(p_m, kappa_ground=float(kg), kappa_obstacle=float(ko))
-                s_mot[(float(kg), float(ko))] = _J([_mrf_mask(f, k, p, m) for f, k, m in zip(frames, cls_best, motions)], masks)
+                for b in (mbetas if (kg or ko) else [b_m]):
+                    p = replace(p_m, kappa_ground=float(kg), kappa_obstacle=float(ko), beta=b)
+                    s_mot[(float(kg), float(ko), b)] = _J([_mrf_mask(f, k, p, m) for f, k, m in zip(frames, cls_best, motions)], masks)
         # the learnt log-likelihood ratio: per fold, fitted on the other folds' labelled regions
         folds = _folds(len(frames), n_folds, fold_of)
         fold_models = [None] * len(frames)
@@ -231,24 +240,26 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
                 for i in held_idx:
                     fold_models[i] = mm
         for km in (kappas_motion if any(m is not None for m in fold_models) else ()):
-            p = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=float(km))
-            s_mot[("llr", float(km))] = _J([_mrf_mask(f, k, p, m, mm) for f, k, m, mm in zip(frames, cls_best, motions, fold_models)],
-                                           masks)
+            for b in mbetas:
+                p = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=float(km), beta=b)
+                s_mot[("llr", float(km), b)] = _J([_mrf_mask(f, k, p, m, mm) for f, k, m, mm in
+                                                   zip(frames, cls_best, motions, fold_models)], masks)
         best = _best(s_mot)
         if best[0] == "llr":
-            p_m = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=best[1])
+            p_m = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=best[1], beta=best[2])
         else:
-            p_m = replace(p_m, kappa_ground=best[0], kappa_obstacle=best[1], kappa_motion=0.0)
+            p_m = replace(p_m, kappa_ground=best[0], kappa_obstacle=best[1], kappa_motion=0.0, beta=best[2])
         cv["mrf_motion"] = s_mot[best]
         if any(m is not None and m.valid for m in motions):
             motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
     scores = {
         "world_model": {f"R={R:g},max_per_label={cap}": v for (R, cap), v in s_wm.items()},
         "mrf": {f"weighting={wt},beta={b:g},c={c:g}": v for (wt, b, c), v in s_mrf.items()},
-        "mrf_motion": {(f"kappa_motion={k[1]:g}" if k[0] == "llr" else f"kappa_ground={k[0]:g},kappa_obstacle={k[1]:g}"): v
-                       for k, v in s_mot.items()},
+        "mrf_motion": {(f"kappa_motion={k[1]:g},beta={k[2]:g}" if k[0] == "llr" else
+                        f"kappa_ground={k[0]:g},kappa_obstacle={k[1]:g},beta={k[2]:g}"): v for k, v in s_mot.items()},
     }
-    return Selection(radius=float(R_wm), max_per_label=int(cap_wm), params=p_m, scores=scores, cv_J=cv, motion_model=motion_model)
+    return Selection(radius=float(R_wm), max_per_label=int(cap_wm), params=p_m, scores=scores, cv_J=cv, motion_model=motion_model,
+                     mrf_params=replace(p0, beta=b_m, edge_c=c_m, weighting=wt_m))
 
 
 def select_annealing(problems, starts, schedules=SCHEDULES, rng=None):
