@@ -5,6 +5,7 @@ Human-readable text and progress go to stderr, so ``mav-ssl eval flow --json > f
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import math
@@ -131,11 +132,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _blas_one_thread():
+    """numpy's BLAS on one thread for every command.  The onboard loop is single-threaded and all
+    its matrices are small: a multi-threaded BLAS spins more than it computes on them (the texton
+    product of a frame, 30 x 41 @ 41 x 2028, took 7.7 ms on 2 busy cores against 0.15 ms on one)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        result = args.func(args)
+        with _blas_one_thread():
+            result = args.func(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

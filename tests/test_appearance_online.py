@@ -233,3 +233,38 @@ def test_non_linear_learner_gets_the_papers_window_map():
     m = S.roughness_map(frames[0])
     ref = sliding_window_map(D, S.regressor, frames[0], S.map_window_px, rng=0)
     np.testing.assert_array_equal(m.values, ref.values)
+
+
+def test_grid_histograms_count_every_grid_patch_of_the_window():
+    S, rng = _trained(n_frames=300)
+    D = S.dictionary
+    img = _frame(rng)[0]
+    luma, chroma = D.channels(img)
+    st = S.histogram_stride_px
+    for window in (None, (160, 120)):
+        got = S.estimate(img, window_px=window)
+        # independently: every patch whose corner is on the grid and that lies wholly inside the window
+        Hl, Wl = luma.shape
+        y0g, x0g = ((Hl - 6) % st) // 2, ((Wl - 6) % st) // 2
+        ys, xs = np.meshgrid(np.arange(y0g, Hl - 5, st), np.arange(x0g, Wl - 5, st), indexing="ij")
+        if window is not None:
+            w, h = window[0] // D.scale, window[1] // D.scale
+            wx0, wy0 = (Wl - w) // 2, (Hl - h) // 2
+            keep = (ys >= wy0) & (ys + 6 <= wy0 + h) & (xs >= wx0) & (xs + 6 <= wx0 + w)
+            ys, xs = ys[keep], xs[keep]
+        ps = D.extract((luma, chroma), ys.ravel(), xs.ravel())
+        np.testing.assert_allclose(got.histogram, texton_histogram(D.label_patches(ps), D.n_textons), atol=1e-12)
+
+
+def test_grid_histograms_learn_the_relation_better_than_random_patches():
+    # the same frames and labels; histograms from 100 random patches carry sampling noise that the
+    # grid does not, so the held-out error of the learned relation must drop
+    errs = {}
+    for stride in (None, 3):
+        S, rng = _trained(n_frames=400, seed=2, histogram_stride_px=stride)
+        S.learning_ = False
+        test = [_frame(np.random.default_rng(100 + i)) for i in range(80)]
+        pred = np.array([S.estimate(img, window_px=None).roughness for img, _ in test])
+        truth = np.array([0.06 + 1.2 * f for _, f in test])
+        errs[stride] = float(np.sqrt(np.mean((pred - truth) ** 2)))
+    assert errs[3] < 0.8 * errs[None], errs

@@ -140,9 +140,9 @@ def test_transform_is_a_distribution_over_the_central_window():
     assert D.transform(img, n_patches=200, window_px=(240, 180)).max() < 1.0
 
 
-@pytest.mark.parametrize("color", ["gray", "yuv"])
-def test_nearest_texton_kernel_matches_brute_force(color):
-    D, grass, brick = _fitted_dictionary(color)
+@pytest.mark.parametrize("color,brightness", [("gray", None), ("yuv", None), ("gray", 3.0), ("yuv", 3.0)])
+def test_nearest_texton_kernel_matches_brute_force(color, brightness):
+    D, grass, brick = _fitted_dictionary(color, brightness_scale=brightness)
     img = grass.copy()
     img[40:200, 100:220] = brick[40:200, 100:220]
     ps = D.sample(img, 3000, window_px=None)
@@ -152,14 +152,17 @@ def test_nearest_texton_kernel_matches_brute_force(color):
     brute = d2.argmin(1)
     got = D.label_patches(ps)
     srt = np.sort(d2, axis=1)
-    clear = (srt[:, 1] - srt[:, 0]) > 1e-3 * (1 + srt[:, 0])   # not a near-tie
+    # not a near-tie: the packed kernel resolves scores x·c - |c|²/2 + B to 2**-18 of their size
+    # (B bounds the score; absolute features make it larger), i.e. d² to 2 · 2**-18 · (B + d²/2)
+    clear = (srt[:, 1] - srt[:, 0]) > 8 * 2.0 ** -18 * (D._B + srt[:, 1])
     assert clear.mean() > 0.98
     np.testing.assert_array_equal(got[clear], brute[clear])
 
 
-@pytest.mark.parametrize("color,stride", [("gray", 1), ("gray", 3), ("yuv", 2)])
-def test_dense_and_sparse_paths_label_identically(color, stride):
-    D, grass, brick = _fitted_dictionary(color)
+@pytest.mark.parametrize("color,stride,brightness", [("gray", 1, None), ("gray", 3, None), ("yuv", 2, None),
+                                                     ("yuv", 3, 3.0)])
+def test_dense_and_sparse_paths_label_identically(color, stride, brightness):
+    D, grass, brick = _fitted_dictionary(color, brightness_scale=brightness)
     img = grass.copy()
     img[30:150, 50:250] = brick[30:150, 50:250]
     grid = D.label_image(img, stride_px=stride)
@@ -169,8 +172,43 @@ def test_dense_and_sparse_paths_label_identically(color, stride):
     ys, xs = grid.origin_yx_px[0] + stride * i, grid.origin_yx_px[1] + stride * j
     luma, chroma = P.to_channels(img, color)
     ps = P.extract_patches(luma, P.chroma_patch_sums(chroma, D.patch_px), ys, xs, D.patch_px, D.contrast_eps,
-                           D.chroma_scale)
+                           D.chroma_scale, brightness)
     np.testing.assert_array_equal(D.label_patches(ps), grid.labels[i, j])
+
+
+def test_kept_brightness_is_an_absolute_feature():
+    D, grass, _ = _fitted_dictionary(brightness_scale=4.0)
+    dark = (grass // 2 + 40).astype(np.uint8)
+    luma, _ = P.to_channels(dark, "gray")
+    ys, xs = np.array([10, 50, 90]), np.array([20, 60, 100])
+    a = P.extract_patches(luma, None, ys, xs, 6, D.contrast_eps, D.chroma_scale, 4.0).features()
+    b = P.extract_patches(luma + np.uint8(60), None, ys, xs, 6, D.contrast_eps, D.chroma_scale, 4.0).features()
+    np.testing.assert_allclose(a[:, :36], b[:, :36], atol=1e-5)        # the pattern is still normalised
+    np.testing.assert_allclose(b[:, 36] - a[:, 36], 60.0 / 4.0, atol=1e-4)   # brightness: 60 grey levels = 15 units
+    mean = luma[ys[:, None] + np.arange(6)[None], :][np.arange(3)[:, None], :, xs[:, None] + np.arange(6)]
+    np.testing.assert_allclose(a[:, 36], (mean.reshape(3, -1).mean(1) - 128.0) / 4.0, atol=1e-4)
+    # and it separates what the normalised textons cannot
+    lab_dark = D.label_image(dark, stride_px=2).labels
+    lab_bright = D.label_image(dark + np.uint8(60), stride_px=2).labels
+    assert np.mean(lab_dark != lab_bright) > 0.5
+
+
+@pytest.mark.parametrize("level,stride,window", [(0, 3, (160, 120)), (1, 3, (160, 120)), (1, 2, (101, 77)),
+                                                 (0, 1, None), (1, 4, (320, 240))])
+def test_grid_window_cells_are_the_patches_wholly_inside_the_window(level, stride, window):
+    D, grass, _ = _fitted_dictionary()
+    D.pyramid_level = level
+    grid = D.label_image(grass, stride_px=stride)
+    rows, cols = grid.window_cells(window)
+    Hg, Wg = grid.labels.shape
+    ys = grid.origin_yx_px[0] + stride * np.arange(Hg)
+    xs = grid.origin_yx_px[1] + stride * np.arange(Wg)
+    wl = None if window is None else (window[0] >> level, window[1] >> level)
+    x0, y0, w, h = P.central_window(grid.level_hw, wl)
+    inside_y = (ys >= y0) & (ys + 6 <= y0 + h)
+    inside_x = (xs >= x0) & (xs + 6 <= x0 + w)
+    np.testing.assert_array_equal(np.arange(Hg)[rows], np.flatnonzero(inside_y))
+    np.testing.assert_array_equal(np.arange(Wg)[cols], np.flatnonzero(inside_x))
 
 
 def test_patch_features_ignore_brightness():
@@ -204,8 +242,55 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="BGR"):
         TextonDictionary(color="yuv").partial_fit(grass)
     with pytest.raises(ValueError, match="n_textons"):
-        TextonDictionary(n_textons=40).partial_fit(np.dstack([grass] * 3))
+        TextonDictionary(n_textons=2000).partial_fit(np.dstack([grass] * 3))
     with pytest.raises(ValueError, match="not fitted"):
         TextonDictionary().transform(grass)
     with pytest.raises(ValueError, match="smaller"):
         D.transform(grass[:4, :4])
+
+
+@pytest.mark.parametrize("K", [2, 30, 32, 33, 48, 64, 100])
+def test_packed_argmax_matches_numpy_argmax_beyond_32_rows(K):
+    from mav_ssl.appearance.textons import _argmax_positive_packed
+    rng = np.random.default_rng(K)
+    S = rng.uniform(1.0, 50.0, size=(K, 5000)).astype(np.float32)
+    want = np.argmax(S, axis=0)
+    srt = np.sort(S.astype(np.float64), axis=0)
+    clear = (srt[-1] - srt[-2]) > 1e-4 * srt[-1]   # not a near-tie at the index bits' resolution
+    assert clear.mean() > 0.9
+    got = _argmax_positive_packed(S.copy())
+    assert got.min() >= 0 and got.max() < K
+    np.testing.assert_array_equal(got[clear], want[clear])
+
+
+def test_dictionary_of_64_textons_labels_like_brute_force():
+    grass, brick = _texture("grass.png"), _texture("brick.png")
+    D = TextonDictionary(n_textons=64, rng=3, decay_patches=3000)
+    for _ in range(30):
+        D.partial_fit(grass)
+        D.partial_fit(brick)
+    img = grass.copy()
+    img[40:200, 100:220] = brick[40:200, 100:220]
+    ps = D.sample(img, 3000, window_px=None)
+    X = ps.features().astype(np.float64)
+    d2 = ((X[:, None, :] - D.textons_.astype(np.float64)[None]) ** 2).sum(-1)
+    srt = np.sort(d2, axis=1)
+    clear = (srt[:, 1] - srt[:, 0]) > 1e-3 * (1 + srt[:, 0])
+    assert clear.mean() > 0.95
+    got = D.label_patches(ps)
+    assert got.max() >= 32                      # indices above the old 5-bit cap are produced
+    np.testing.assert_array_equal(got[clear], d2.argmin(1)[clear])
+
+
+def test_novelty_threshold_comes_from_an_even_sample_of_the_whole_flight():
+    rng = np.random.default_rng(5)
+    D = TextonDictionary(n_textons=4, patch_px=2, init_patches=4, check_patches=10 ** 9, rng=0)
+    batches = [rng.standard_normal((int(rng.integers(30, 130)), 4)).astype(np.float32) for _ in range(300)]
+    for X in batches:
+        D.partial_fit_features(X)
+    seen = np.concatenate(batches)
+    st = D._novelty_stride
+    assert st > 1 and D._novelty_sample.shape[0] <= 8000
+    # exactly every st-th patch of everything learned from (the initial batch included)
+    np.testing.assert_array_equal(D._novelty_sample, seen[::st][: D._novelty_sample.shape[0]])
+    assert D._novelty_sample.shape[0] >= seen[::st].shape[0] - 1

@@ -137,8 +137,7 @@ def window_regression(dictionary: TextonDictionary, regressor, image: np.ndarray
     out = []
     for cell in np.asarray(cells).reshape(-1, 2):
         ys, xs = window_cells(luma.shape, dictionary.patch_px, stride_px, window_px // dictionary.scale, cell)
-        ps = _p.extract_patches(luma, chroma, ys, xs, dictionary.patch_px, dictionary.contrast_eps,
-                                dictionary.chroma_scale)
+        ps = dictionary.extract((luma, chroma), ys, xs)
         q = texton_histogram(dictionary.label_patches(ps), int(dictionary.n_textons))
         out.append(float(regressor.predict(q[None])[0]))
     return np.array(out)
@@ -168,8 +167,7 @@ def sliding_window_map(dictionary: TextonDictionary, regressor, image: np.ndarra
     span = win - p + 1
     ys = WY.reshape(-1, 1) + rng.integers(0, span, size=(n_win, n_patches))
     xs = WX.reshape(-1, 1) + rng.integers(0, span, size=(n_win, n_patches))
-    ps = _p.extract_patches(luma, chroma, ys.ravel(), xs.ravel(), p, dictionary.contrast_eps,
-                            dictionary.chroma_scale)
+    ps = dictionary.extract((luma, chroma), ys.ravel(), xs.ravel())
     labels = dictionary.label_patches(ps).reshape(n_win, n_patches)
     K = int(dictionary.n_textons)
     counts = np.bincount((labels + K * np.arange(n_win)[:, None]).ravel(), minlength=n_win * K)

@@ -55,11 +55,16 @@ __all__ = ["AppearanceSSL", "AppearanceEstimate", "TrainingGate", "training_gate
 TARGETS = ("roughness_px", "roughness_rel")
 
 
+NOVELTY_QUANTILE = 0.9   # of the default dictionary; docs/appearance.md says how it was chosen
+
+
 def default_dictionary(rng=None) -> TextonDictionary:
-    """The texton dictionary AppearanceSSL uses unless given one: colour (YUV) textons with a
-    strong chroma weight, 6 × 6 px patches of the half-resolution image.  Chosen on
-    ``mav-ssl eval appearance`` (docs/appearance.md has the comparison)."""
-    return TextonDictionary(color="yuv", chroma_scale=4.0, pyramid_level=1, rng=rng)
+    """The texton dictionary AppearanceSSL uses unless given one: colour (YUV) textons that keep
+    the patch's brightness and chroma as absolute features beside the normalised luma pattern,
+    6 × 6 px patches of the half-resolution image.  Weights chosen on development flights of
+    ``mav-ssl eval appearance`` (another seed than the reported one; docs/appearance.md)."""
+    return TextonDictionary(color="yuv", chroma_scale=4.0, brightness_scale=3.0, pyramid_level=1,
+                            novelty_quantile=NOVELTY_QUANTILE, rng=rng)
 
 
 @dataclass(frozen=True)
@@ -131,6 +136,15 @@ def _histogram_and_familiarity(D: TextonDictionary, patches: PatchSet) -> tuple[
     return texton_histogram(labels, int(D.n_textons)), float(np.mean(d2 <= D.novelty_d2_))
 
 
+def _grid_histogram_and_familiarity(D: TextonDictionary, grid, window_px) -> tuple[np.ndarray, float]:
+    """Texton distribution and familiar fraction of the grid patches inside ``window_px``."""
+    rows, cols = grid.window_cells(window_px)
+    labels, d2 = grid.labels[rows, cols], grid.d2[rows, cols]
+    if labels.size == 0:
+        raise ValueError(f"no grid patch lies inside the window {window_px}")
+    return texton_histogram(labels.ravel(), int(D.n_textons)), float(np.mean(d2 <= D.novelty_d2_))
+
+
 class _Buffer:
     """FIFO of trustworthy frames: raw patches (to recompute histograms), histogram, ε*."""
 
@@ -168,7 +182,10 @@ class AppearanceSSL:
     ----------
     dictionary : TextonDictionary or None (default :func:`default_dictionary`)
     regressor : learner with partial_fit/fit/predict or None (default LinearRoughnessRegressor())
-    classifier : TextonNaiveBayes or None (default ``TextonNaiveBayes(kind="gaussian")``)
+    classifier : TextonNaiveBayes or None (default ``TextonNaiveBayes(kind="gaussian",
+        var_smoothing=0.1)``: a variance floor of a tenth of the widest bin's variance, so that rare
+        textons with near-zero variance do not dominate the likelihood ratio; chosen on development
+        flights, it halved the disagreement with the learner's class on held-out passes)
     target : "roughness_px" (ε*, px/frame, the paper's) or "roughness_rel" (ε* / mean flow)
     min_flow_px : float, default 1.0 — least mean flow (px/frame) of a training frame
     min_inliers : int, default 0
@@ -180,6 +197,15 @@ class AppearanceSSL:
     min_train : int, default 20 — stored frames needed before the first fit
     concurrent : bool, default False
     train_window_px : (w, h) or None, default None (whole image)
+    histogram_stride_px : int or None, default 3
+        How a window's texton distribution is measured.  An int: from *every* patch on a grid of
+        this step (pixels of the dictionary's pyramid level; 3 with the default dictionary is a
+        6 px step, ~2000 patches over a 320 × 240 frame), labelled once per frame.  None: from the
+        dictionary's ``n_patches`` random patches, as the paper.  The grid removes the sampling
+        noise of 100 patches over 30 bins (on ``eval appearance`` it lowers the held-out error by
+        about a fifth) and costs one labelling of the frame.  The buffer still keeps
+        ``n_patches`` random raw patches per frame: after the dictionary changes, the stored
+        histograms are recomputed from those.
     map_window_px, map_stride_px : dense map window (full-resolution px, default 50 as the paper) and
         grid step (px of the dictionary's pyramid level, default 3: with the default dictionary a
         50 × 50 window then averages 7 × 7 = 49 patches — the paper's 50 — and the map has a 6 px step)
@@ -189,7 +215,8 @@ class AppearanceSSL:
     def __init__(self, dictionary=None, regressor=None, classifier=None, target="roughness_px",
                  min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="prediction",
                  discount_unfamiliar=True, buffer_frames=4000, refit_every=50, min_train=20,
-                 concurrent=False, train_window_px=None, map_window_px=50, map_stride_px=3, rng=None):
+                 concurrent=False, train_window_px=None, histogram_stride_px=3, map_window_px=50, map_stride_px=3,
+                 rng=None):
         if target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
         if nb_labels not in ("flow", "prediction"):
@@ -198,7 +225,7 @@ class AppearanceSSL:
             raise ValueError(f"threshold must be 'otsu' or a number, got {threshold!r}")
         self.dictionary = dictionary if dictionary is not None else default_dictionary(rng)
         self.regressor = regressor if regressor is not None else LinearRoughnessRegressor()
-        self.classifier = classifier if classifier is not None else TextonNaiveBayes(kind="gaussian")
+        self.classifier = classifier if classifier is not None else TextonNaiveBayes(kind="gaussian", var_smoothing=0.1)
         self.target = target
         self.min_flow_px = float(min_flow_px)
         self.min_inliers = int(min_inliers)
@@ -209,6 +236,9 @@ class AppearanceSSL:
         self.min_train = int(min_train)
         self.concurrent = bool(concurrent)
         self.train_window_px = train_window_px
+        if histogram_stride_px is not None and int(histogram_stride_px) < 1:
+            raise ValueError(f"histogram_stride_px must be a positive int or None, got {histogram_stride_px!r}")
+        self.histogram_stride_px = histogram_stride_px
         self.map_window_px = int(map_window_px)
         self.map_stride_px = int(map_stride_px)
         self._buf = _Buffer(buffer_frames)
@@ -243,17 +273,25 @@ class AppearanceSSL:
         channels = D.channels(image)   # once per frame: colour conversion and pyramid level
         # one extraction for both patch sets: training (the flow's field of view, so that q and ε*
         # describe the same area) and estimate (the dictionary's window)
+        dense = self.histogram_stride_px is not None
         ys1, xs1 = (D.random_positions(channels, window_px=self.train_window_px) if self.learning_
                     else (np.zeros(0, np.intp), np.zeros(0, np.intp)))
-        ys2, xs2 = D.random_positions(channels)
+        ys2, xs2 = (np.zeros(0, np.intp), np.zeros(0, np.intp)) if dense else D.random_positions(channels)
         both = D.extract(channels, np.r_[ys1, ys2], np.r_[xs1, xs2])
         n1 = ys1.size
         window = both.take(slice(n1, None))
+        grid = None
         if self.learning_:
             patches = both.take(slice(0, n1))
             if not getattr(D, "frozen_", False):
                 D.partial_fit_patches(patches)
-            h_train = D.histogram_patches(patches) if hasattr(D, "textons_") else None
+            h_train = None
+            if hasattr(D, "textons_"):
+                if dense:   # labelled after the update: the labels of the current dictionary
+                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True)
+                    h_train = _grid_histogram_and_familiarity(D, grid, self.train_window_px)[0]
+                else:
+                    h_train = D.histogram_patches(patches)
             if gate.ok:
                 self._buf.add(patches, h_train, gate.target)
                 trained = True
@@ -263,7 +301,14 @@ class AppearanceSSL:
                 self._maybe_refit(trained, h_train, gate.target)
         else:
             train_reason = "learning off"
-        hf = _histogram_and_familiarity(D, window) if hasattr(D, "textons_") else None
+        hf = None
+        if hasattr(D, "textons_"):
+            if dense:
+                if grid is None:
+                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True)
+                hf = _grid_histogram_and_familiarity(D, grid, D.window_px)
+            else:
+                hf = _histogram_and_familiarity(D, window)
         return self._estimate(hf, trained, train_reason)
 
     def estimate(self, image: np.ndarray, window_px="default") -> AppearanceEstimate:
@@ -277,7 +322,11 @@ class AppearanceSSL:
         D = self.dictionary
         if not hasattr(D, "textons_"):
             return None
-        return _histogram_and_familiarity(D, D.sample_channels(channels, window_px=window_px))
+        wp = D.window_px if window_px == "default" else window_px
+        if self.histogram_stride_px is not None:
+            grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True)
+            return _grid_histogram_and_familiarity(D, grid, wp)
+        return _histogram_and_familiarity(D, D.sample_channels(channels, window_px=wp))
 
     def _maybe_refit(self, trained: bool, h, y):
         D = self.dictionary
@@ -390,8 +439,9 @@ class AppearanceSSL:
                       threshold=self.threshold, nb_labels=self.nb_labels,
                       discount_unfamiliar=self.discount_unfamiliar, refit_every=self.refit_every,
                       min_train=self.min_train, concurrent=self.concurrent,
-                      train_window_px=self.train_window_px, map_window_px=self.map_window_px,
-                      map_stride_px=self.map_stride_px, buffer_frames=self._buf.capacity,
+                      train_window_px=self.train_window_px, histogram_stride_px=self.histogram_stride_px,
+                      map_window_px=self.map_window_px, map_stride_px=self.map_stride_px,
+                      buffer_frames=self._buf.capacity,
                       regressor_kind=type(self.regressor).__name__)
         save_npz(d / "ssl.npz", "AppearanceSSL", params, {},
                  {"threshold": self.threshold_, "fit_version": self._fit_version})

@@ -11,6 +11,12 @@ A patch is ``p × p`` pixels (default 6 × 6).  Two colour modes:
     chroma_scale``: ``d = p² + 2`` features.  At 6 × 6 px chroma is nearly constant inside a patch,
     so its mean carries the colour; leaving it out of the contrast normalisation keeps colour absolute.
 
+Either mode can keep the patch's *brightness* too (``brightness_scale``, grey levels of mean luma
+worth one feature unit): one more feature ``(mean - 128) / brightness_scale`` before the chroma.
+The luma *pattern* stays normalised (the paper's textons); the mean joins the colour as an
+absolute feature, because it is what tells many surfaces apart (a sunlit roof from dark grass of
+the same structure and hue) and normalising it away cost ``eval appearance`` half its accuracy.
+
 Patches are held as columns of a *patch matrix* (:class:`PatchSet`) whose extra rows carry each
 patch's mean and contrast, so that the nearest-texton search is one matrix product (see
 ``TextonDictionary``).  The random sampler (one fancy-indexing gather) and the dense grid (``p²``
@@ -47,11 +53,12 @@ class PatchSet:
 
     Attributes
     ----------
-    data : (p*p + 2, n) or (p*p + 4, n) float32
+    data : (p*p + 2 + a, n) float32, a = 0..3 absolute features
         Rows ``[0, p²)``: raw luma of each patch, row-major inside the patch (grey levels 0..255).
         Row ``p²``: patch mean.  Row ``p²+1``: regularised contrast ``s = sqrt(var + eps²)``.
-        yuv only, rows ``p²+2, p²+3``: ``s · (mean U - 128) / chroma_scale`` and the same for V
-        (pre-multiplied by ``s`` because the texton score is scaled by ``s``).
+        Rows ``p²+2 ...``: the absolute features, each pre-multiplied by ``s`` (the texton score is
+        scaled by ``s``): ``s · (mean - 128) / brightness_scale`` if brightness is kept, then (yuv)
+        ``s · (mean U - 128) / chroma_scale`` and the same for V.
     patch_px : int
     """
 
@@ -63,15 +70,16 @@ class PatchSet:
         return int(self.data.shape[1])
 
     @property
-    def has_chroma(self) -> bool:
-        return self.data.shape[0] == self.patch_px ** 2 + 4
+    def n_absolute(self) -> int:
+        """Number of absolute (not normalised) features: brightness and/or chroma, 0..3."""
+        return self.data.shape[0] - self.patch_px ** 2 - 2
 
     def features(self) -> np.ndarray:
-        """Normalised feature vectors, one row per patch: (n, d) float32."""
+        """Feature vectors, one row per patch: (n, p² + n_absolute) float32."""
         d = self.patch_px ** 2
         s = self.data[d + 1]
         Y = (self.data[:d] - self.data[d]) / s
-        if not self.has_chroma:
+        if not self.n_absolute:
             return np.ascontiguousarray(Y.T)
         return np.ascontiguousarray(np.concatenate([Y, self.data[d + 2:] / s], axis=0).T)
 
@@ -162,16 +170,25 @@ def _exact_sums(luma_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return luma_p.sum(axis=0).astype(np.float64), (luma_p * luma_p).sum(axis=0).astype(np.float64)
 
 
+def n_rows(patch_px: int, chroma: bool, brightness_scale: float | None) -> int:
+    """Rows of a patch matrix: luma, mean, contrast, then the absolute features."""
+    return int(patch_px) ** 2 + 2 + (brightness_scale is not None) + 2 * bool(chroma)
+
+
 def _fill_stats(buf: np.ndarray, d: int, sums: np.ndarray, sqsums: np.ndarray, contrast_eps: float,
-                chroma_sums: np.ndarray | None, chroma_scale: float) -> None:
-    """Write the mean, contrast and scaled-chroma rows of a patch matrix from exact patch sums."""
+                chroma_sums: np.ndarray | None, chroma_scale: float, brightness_scale: float | None) -> None:
+    """Write the mean, contrast, brightness and chroma rows of a patch matrix from exact patch sums."""
     mean = sums * (1.0 / d)
     var = np.maximum(sqsums * (1.0 / d) - mean * mean, 0.0)
     s = np.sqrt(var + float(contrast_eps) ** 2)
     buf[d] = mean
     buf[d + 1] = s
+    r = d + 2
+    if brightness_scale is not None:
+        buf[r] = (mean - 128.0) * (s * (1.0 / float(brightness_scale)))
+        r += 1
     if chroma_sums is not None:
-        buf[d + 2:] = (chroma_sums * (1.0 / d) - 128.0) * (s * (1.0 / chroma_scale))
+        buf[r:] = (chroma_sums * (1.0 / d) - 128.0) * (s * (1.0 / chroma_scale))
 
 
 def chroma_patch_sums(chroma, patch_px: int):
@@ -184,17 +201,19 @@ def chroma_patch_sums(chroma, patch_px: int):
 
 
 def extract_patches(luma: np.ndarray, chroma_sums: np.ndarray | None, ys: np.ndarray, xs: np.ndarray,
-                    patch_px: int, contrast_eps: float, chroma_scale: float) -> PatchSet:
+                    patch_px: int, contrast_eps: float, chroma_scale: float,
+                    brightness_scale: float | None = None) -> PatchSet:
     """Patches with top-left corners ``(ys[i], xs[i])``: one fancy-indexing gather.
 
-    ``luma`` from :func:`to_channels`, ``chroma_sums`` from :func:`chroma_patch_sums` (None: gray).
+    ``luma`` from :func:`to_channels`, ``chroma_sums`` from :func:`chroma_patch_sums` (None: gray);
+    ``brightness_scale`` None: brightness normalised away (the paper's), else kept (module docstring).
     """
     ys = np.asarray(ys, dtype=np.intp).reshape(-1)
     xs = np.asarray(xs, dtype=np.intp).reshape(-1)
     H, W = luma.shape
     p = int(patch_px)
     d = p * p
-    buf = np.empty((d + (2 if chroma_sums is None else 4), ys.size), np.float32)
+    buf = np.empty((n_rows(p, chroma_sums is not None, brightness_scale), ys.size), np.float32)
     if ys.size == 0:
         return PatchSet(buf, p)
     if ys.min() < 0 or xs.min() < 0 or ys.max() + p > H or xs.max() + p > W:
@@ -205,7 +224,7 @@ def extract_patches(luma: np.ndarray, chroma_sums: np.ndarray | None, ys: np.nda
     luma_p[...] = luma.reshape(-1)[flat]
     sums, sq = _exact_sums(luma_p)
     cs = None if chroma_sums is None else np.stack([c[ys, xs] for c in chroma_sums])
-    _fill_stats(buf, d, sums, sq, contrast_eps, cs, chroma_scale)
+    _fill_stats(buf, d, sums, sq, contrast_eps, cs, chroma_scale, brightness_scale)
     return PatchSet(buf, p)
 
 
@@ -224,7 +243,8 @@ def grid_origin(shape_hw: tuple[int, int], patch_px: int, stride_px: int) -> tup
 
 
 def extract_grid(luma: np.ndarray, chroma_sums: np.ndarray | None, patch_px: int, stride_px: int,
-                 contrast_eps: float, chroma_scale: float) -> tuple[PatchSet, tuple[int, int], tuple[int, int]]:
+                 contrast_eps: float, chroma_scale: float, brightness_scale: float | None = None,
+                 ) -> tuple[PatchSet, tuple[int, int], tuple[int, int]]:
     """All patches whose top-left corners lie on a regular grid of step ``stride_px``.
 
     ``luma`` from :func:`to_channels`, ``chroma_sums`` from :func:`chroma_patch_sums` (None: gray).
@@ -243,7 +263,7 @@ def extract_grid(luma: np.ndarray, chroma_sums: np.ndarray | None, patch_px: int
     s = int(stride_px)
     p = int(patch_px)
     d = p * p
-    buf = np.empty((d + (2 if chroma_sums is None else 4), Hg, Wg), np.float32)
+    buf = np.empty((n_rows(p, chroma_sums is not None, brightness_scale), Hg, Wg), np.float32)
     # One row of the patch matrix per offset (dy, dx) inside the patch: a shifted, strided view of
     # the image.  Split into s×s polyphase planes first so every copy reads contiguous rows.
     phases = [[np.ascontiguousarray(luma[y0 + a::s, x0 + b::s]) for b in range(s)] for a in range(s)]
@@ -256,5 +276,5 @@ def extract_grid(luma: np.ndarray, chroma_sums: np.ndarray | None, patch_px: int
     cs = None if chroma_sums is None else np.stack([c[sl].reshape(-1) for c in chroma_sums])
     luma_p = buf[:d]
     # exact integer column sums, the same numbers extract_patches computes (see there)
-    _fill_stats(buf, d, *_exact_sums(luma_p), contrast_eps, cs, chroma_scale)
+    _fill_stats(buf, d, *_exact_sums(luma_p), contrast_eps, cs, chroma_scale, brightness_scale)
     return PatchSet(buf, patch_px), (Hg, Wg), (y0, x0)

@@ -37,7 +37,8 @@ Nearest texton, vectorised
 --------------------------
 With the feature ``x = (p - μ)/s``, ``‖x - c‖² = ‖x‖² - 2 x·c + ‖c‖²`` and ``‖x‖²`` does not depend
 on c, so the nearest texton maximises ``x·c - ‖c‖²/2``; multiplying by ``s > 0``:
-``p·c_Y - μ Σc_Y - s ‖c‖²/2 (+ s·uv·c_UV)`` — one (K × (d+2)) @ ((d+2) × n) product with the patch
+``p·c_Y - μ Σc_Y - s ‖c‖²/2 (+ s·a·c_a)`` (``a`` the absolute features: brightness, chroma) — one
+(K × (d+2+|a|)) @ ((d+2+|a|) × n) product with the patch
 matrix of :class:`~mav_ssl.appearance.patches.PatchSet`, no per-patch division; the arg-max over
 the K rows is one integer reduction (``_argmax_positive_packed``).  The random patches of a frame
 and the dense grid of the map build identical patch columns, so both label a patch identically.
@@ -70,22 +71,33 @@ def _argmax_rows(S: np.ndarray) -> np.ndarray:
     return np.argmax(S, axis=0)
 
 
-_K_BITS = 5  # low mantissa bits that carry the texton index in _argmax_positive_packed
+_K_BITS_MAX = 10  # at most 1024 textons: the index bits then leave 13 of float32's 23 mantissa bits
+
+
+def _k_bits(n_rows: int) -> int:
+    """Low mantissa bits that carry a row index < n_rows in _argmax_positive_packed (>= 1)."""
+    if n_rows < 1:
+        raise ValueError(f"n_rows={n_rows} should be >= 1")
+    return max(1, (int(n_rows) - 1).bit_length())
 
 
 def _argmax_positive_packed(S: np.ndarray) -> np.ndarray:
-    """Row index of the maximum of each column of a *positive* float32 ``S`` (K <= 32, n); S is
+    """Row index of the maximum of each column of a *positive* float32 ``S`` (K, n); S is
     overwritten.
 
-    Positive IEEE floats order like their bit patterns read as int32, so replacing the 5 lowest
-    mantissa bits by the row index and taking an integer maximum over the rows gives the argmax in
-    one vectorised reduction (~8x faster than numpy's argmax along a short axis).  Scores closer than
-    2**-18 relative count as tied and go to the higher index — a texton that near is as good a match.
+    Positive IEEE floats order like their bit patterns read as int32, so replacing the b =
+    ceil(log2 K) lowest mantissa bits by the row index and taking an integer maximum over the rows
+    gives the argmax in one vectorised reduction (~8x faster than numpy's argmax along a short
+    axis).  Scores closer than 2**-(23-b) relative (2**-18 for K <= 32, 2**-17 for K <= 64) count
+    as tied and go to the higher index — a texton that near is as good a match.
     """
+    b = _k_bits(S.shape[0])
+    if b > _K_BITS_MAX:
+        raise ValueError(f"K={S.shape[0]} rows should be <= {1 << _K_BITS_MAX} for the packed argmax")
     I = S.view(np.int32)
-    np.bitwise_and(I, np.int32(~((1 << _K_BITS) - 1)), out=I)
+    np.bitwise_and(I, np.int32(~((1 << b) - 1)), out=I)
     np.bitwise_or(I, np.arange(S.shape[0], dtype=np.int32)[:, None], out=I)
-    return np.bitwise_and(I.max(axis=0), np.int32((1 << _K_BITS) - 1)).astype(np.intp)
+    return np.bitwise_and(I.max(axis=0), np.int32((1 << b) - 1)).astype(np.intp)
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +113,8 @@ class TextonGrid:
     origin_yx_px : (int, int), pixels of the pyramid level
     level_hw : (int, int), size of the pyramid level the patches come from
     scale : int, full-resolution pixels per level pixel (2^pyramid_level)
+    d2 : (Hg, Wg) float64 or None
+        Squared feature distance of each patch to its texton (``label_grid(return_d2=True)``).
     """
 
     labels: np.ndarray
@@ -109,6 +123,26 @@ class TextonGrid:
     origin_yx_px: tuple[int, int]
     level_hw: tuple[int, int]
     scale: int = 1
+    d2: np.ndarray | None = None
+
+    def window_cells(self, window_px) -> tuple[slice, slice]:
+        """Grid rows and columns of the patches lying wholly inside the centred window ``window_px``
+        ((w, h) full-resolution px; None = whole image) — the patches a random sample of that
+        window draws from."""
+        Hg, Wg = self.labels.shape
+        if window_px is None:
+            return slice(0, Hg), slice(0, Wg)
+        wl = (max(int(window_px[0]) // self.scale, 1), max(int(window_px[1]) // self.scale, 1))
+        x0, y0, w, h = _p.central_window(self.level_hw, wl)
+        if w < self.patch_px or h < self.patch_px:
+            raise ValueError(f"window {w}x{h} px (pyramid level) is smaller than the {self.patch_px} px patch")
+        (oy, ox), st = self.origin_yx_px, self.stride_px
+
+        def span(lo, n, o, count):   # grid indices i with lo <= o + st*i and o + st*i + p <= lo + n
+            i0 = max(0, -(-(lo - o) // st))
+            i1 = min(count, (lo + n - self.patch_px - o) // st + 1)
+            return slice(i0, max(i0, i1))
+        return span(y0, h, oy, Hg), span(x0, w, ox, Wg)
 
     def patch_centres_px(self) -> tuple[np.ndarray, np.ndarray]:
         """Full-resolution pixel coordinates (row, column) of the grid patches' centres: (Hg,), (Wg,)."""
@@ -138,6 +172,10 @@ class TextonDictionary(BaseEstimator):
         Grey levels added in quadrature to each patch's standard deviation before dividing by it.
     chroma_scale : float, default 16.0
         yuv only: chroma difference (grey levels) that counts as one unit of feature.
+    brightness_scale : float or None, default None
+        None: the patch mean is normalised away with the contrast (the paper's textons).  A number:
+        the mean is kept as one more feature, ``(mean - 128) / brightness_scale``, so a difference
+        of ``brightness_scale`` grey levels counts as one unit (see :mod:`~mav_ssl.appearance.patches`).
     som_shape : (int, int) or None
         Map shape; None = the most square factorisation of ``n_textons``.
     learning_rate : (float, float), default (0.5, 0.005)
@@ -163,7 +201,8 @@ class TextonDictionary(BaseEstimator):
         collect; the dictionary counts as fitted once initialised).
     novelty_quantile : float, default 0.99
         A patch farther from its nearest texton than this quantile of the distances of the
-        patches the dictionary learned from (``novelty_d2_``) matches no texton: it is *novel*.
+        patches the dictionary learned from (``novelty_d2_``; an even sample of up to 8000 of all
+        of them) matches no texton: it is *novel*.
         ``histogram_patches(..., novelty=True)`` counts such patches in an extra bin.
     pyramid_level : int, default 0
         Patches come from this level of the image pyramid (2 × 2 block means): 1 = the
@@ -175,7 +214,7 @@ class TextonDictionary(BaseEstimator):
     Attributes
     ----------
     textons_ : (n_textons, d) float32
-        Textons in feature space (``d = patch_px²``, + 2 for yuv).
+        Textons in feature space (``d = patch_px²``, + 1 with brightness, + 2 for yuv).
     map_yx_ : (n_textons, 2) float64
         Position of each texton on the SOM map (kmeans: the same layout, unused).
     version_ : int
@@ -186,15 +225,15 @@ class TextonDictionary(BaseEstimator):
     frozen_ : bool
     freeze_reason_ : str ("" while learning, "converged", "max_patches" or "manual")
     novelty_d2_ : float
-        Squared feature distance beyond which a patch is novel (see ``novelty_quantile``),
-        re-measured at every convergence check and at freezing.
+        Squared feature distance beyond which a patch is novel (see ``novelty_quantile``; without
+        the brightness term), re-measured at every convergence check and at freezing.
     """
 
     def __init__(self, n_textons=30, patch_px=6, method="som", color="gray", n_patches=100,
                  window_px=(160, 120), contrast_eps=8.0, chroma_scale=16.0, som_shape=None,
                  learning_rate=(0.5, 0.005), sigma=None, decay_patches=10000, tol=0.02, patience=2,
                  check_patches=2000, min_patches=None, max_patches=None, init="pca", init_patches=300,
-                 novelty_quantile=0.99, pyramid_level=0, rng=None):
+                 novelty_quantile=0.99, pyramid_level=0, brightness_scale=None, rng=None):
         self.n_textons = n_textons
         self.patch_px = patch_px
         self.method = method
@@ -216,12 +255,16 @@ class TextonDictionary(BaseEstimator):
         self.init_patches = init_patches
         self.novelty_quantile = novelty_quantile
         self.pyramid_level = pyramid_level
+        self.brightness_scale = brightness_scale
         self.rng = rng
 
     # ------------------------------------------------------------------ set-up
     @property
     def n_features(self) -> int:
-        return self.patch_px ** 2 + (2 if self.color == "yuv" else 0)
+        return _p.n_rows(self.patch_px, self.color == "yuv", self._brightness()) - 2
+
+    def _brightness(self) -> float | None:
+        return None if self.brightness_scale is None else float(self.brightness_scale)
 
     @property
     def scale(self) -> int:
@@ -249,14 +292,16 @@ class TextonDictionary(BaseEstimator):
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.color not in _p.COLOR_MODES:
             raise ValueError(f"color must be one of {_p.COLOR_MODES}, got {self.color!r}")
-        if not 2 <= int(self.n_textons) <= (1 << _K_BITS):
-            raise ValueError(f"n_textons={self.n_textons} should be in [2, {1 << _K_BITS}].")
+        if not 2 <= int(self.n_textons) <= (1 << _K_BITS_MAX):
+            raise ValueError(f"n_textons={self.n_textons} should be in [2, {1 << _K_BITS_MAX}].")
         if int(self.patch_px) < 2:
             raise ValueError(f"patch_px={self.patch_px} should be >= 2.")
         if int(self.n_patches) < 1:
             raise ValueError(f"n_patches={self.n_patches} should be >= 1.")
         if not self.contrast_eps > 0:
             raise ValueError(f"contrast_eps={self.contrast_eps} should be > 0.")
+        if self.brightness_scale is not None and not float(self.brightness_scale) > 0:
+            raise ValueError(f"brightness_scale={self.brightness_scale} should be > 0 or None.")
         if self.som_shape is not None and int(np.prod(self.som_shape)) != int(self.n_textons):
             raise ValueError(f"som_shape={self.som_shape} does not hold n_textons={self.n_textons}.")
 
@@ -317,6 +362,9 @@ class TextonDictionary(BaseEstimator):
         self._next_check = int(self.check_patches)
         self._n_calm = 0
         self._reservoir = np.empty((0, self.textons_.shape[1]), np.float32)
+        self._novelty_sample = np.empty((0, self.textons_.shape[1]), np.float32)
+        self._novelty_stride = 1
+        self._novelty_phase = 0
         self.novelty_d2_ = float("inf")
         self._build_scorer()
 
@@ -326,19 +374,25 @@ class TextonDictionary(BaseEstimator):
         Row k of ``scorer @ data`` is ``s·(x·c_k - |c_k|²/2 + B)`` for the patch feature x with contrast
         s: the same argmax as the Euclidean distance, and ``B`` (added in the contrast column) makes
         every score positive for the packed argmax.  Bound: ``|x·c - |c|²/2| <= |x||c| + |c|²/2`` and
-        ``|x|² < p² + 2·(128/chroma_scale)²`` (luma part normalised, chroma offsets <= 128).
+        ``|x|² < p² + (128/brightness_scale)² + 2·(128/chroma_scale)²`` (luma part normalised,
+        brightness and chroma offsets <= 128).
         """
         C = self.textons_.astype(np.float64)
         d = self.patch_px ** 2
         half_sq = 0.5 * (C * C).sum(axis=1)
-        x_max = np.sqrt(d + (2.0 * (128.0 / float(self.chroma_scale)) ** 2 if self.color == "yuv" else 0.0))
+        x2_max = float(d)
+        if self.color == "yuv":
+            x2_max += 2.0 * (128.0 / float(self.chroma_scale)) ** 2
+        if self._brightness() is not None:
+            x2_max += (128.0 / self._brightness()) ** 2
+        x_max = np.sqrt(x2_max)
         B = x_max * np.sqrt(2.0 * half_sq.max()) + half_sq.max() + 1.0
         self._B = float(np.float32(B))
         cols = [C[:, :d], -C[:, :d].sum(axis=1, keepdims=True), (self._B - half_sq)[:, None]]
-        if self.color == "yuv":
-            cols.append(C[:, d:])
-        if C.shape[0] > (1 << _K_BITS):
-            raise ValueError(f"n_textons={C.shape[0]} should be <= {1 << _K_BITS} for the packed argmax.")
+        if C.shape[1] > d:
+            cols.append(C[:, d:])   # the absolute features
+        if C.shape[0] > (1 << _K_BITS_MAX):
+            raise ValueError(f"n_textons={C.shape[0]} should be <= {1 << _K_BITS_MAX} for the packed argmax.")
         self._scorer = np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)
 
     def _check_fitted(self):
@@ -378,7 +432,8 @@ class TextonDictionary(BaseEstimator):
     def extract(self, channels, ys, xs) -> _p.PatchSet:
         """The patches with top-left corners ``(ys, xs)`` (pixels of the pyramid level)."""
         luma, chroma_sums = channels
-        return _p.extract_patches(luma, chroma_sums, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale)
+        return _p.extract_patches(luma, chroma_sums, ys, xs, self.patch_px, self.contrast_eps, self.chroma_scale,
+                                  self._brightness())
 
     def partial_fit(self, image, y=None):
         """One online update from ``n_patches`` random patches of ``image`` (no-op once frozen)."""
@@ -437,9 +492,23 @@ class TextonDictionary(BaseEstimator):
         self.n_patches_seen_ = t
         self.n_updates_ += 1
         self._update_reservoir(X)
+        self._update_novelty_sample(X)
         if t >= self._next_check:
             self._convergence_check()
         return self
+
+    def _update_novelty_sample(self, X: np.ndarray, size: int = 8000):
+        # every stride-th patch of the whole flight; when full, keep every other one and double the
+        # stride: an even sample of everything learned from, deterministic.  (The 2000 latest
+        # patches are ~20 frames: whatever happened to be in view then set the novelty threshold.)
+        st = self._novelty_stride
+        first = (-self._novelty_phase) % st
+        self._novelty_sample = np.concatenate([self._novelty_sample, X[first::st]], axis=0)
+        self._novelty_phase = (self._novelty_phase + X.shape[0]) % st
+        while self._novelty_sample.shape[0] > size:
+            self._novelty_sample = self._novelty_sample[::2].copy()
+            self._novelty_stride *= 2
+            self._novelty_phase %= self._novelty_stride
 
     def _update_reservoir(self, X: np.ndarray, size: int = 2000):
         # the latest patches seen: the check asks whether *current* inputs change label
@@ -461,11 +530,25 @@ class TextonDictionary(BaseEstimator):
             self.freeze("max_patches")
 
     def _update_novelty(self):
-        R = self._reservoir
+        R = self._novelty_sample if self._novelty_sample.shape[0] else self._reservoir
         if R.shape[0]:
             C = self.textons_
             d2 = (R * R).sum(1)[:, None] - 2.0 * R @ C.T + (C * C).sum(1)[None, :]
-            self.novelty_d2_ = float(np.quantile(d2.min(axis=1), float(self.novelty_quantile)))
+            j = d2.argmin(axis=1)
+            xb = R[:, self.patch_px ** 2] if self._brightness() is not None else None
+            self.novelty_d2_ = float(np.quantile(self._novelty_distance(d2[np.arange(R.shape[0]), j], xb, j),
+                                                 float(self.novelty_quantile)))
+
+    def _novelty_distance(self, d2, x_brightness, labels):
+        """Squared distance to the nearest texton *without its brightness term*, the one novelty is
+        judged on.  Brightness, when kept, sets which texton is nearest, but it spans the whole range
+        of light over one surface (sunlit tops, shaded sides): left in, it swamps the quantile, and a
+        new ground under other light counts as familiar (``eval appearance``: E2's familiar fraction
+        went from 0.66 to 0.97).  Pattern and chroma tell a new surface."""
+        if self._brightness() is None:
+            return d2
+        cb = self.textons_[labels, self.patch_px ** 2].astype(np.float64)
+        return np.maximum(np.asarray(d2, np.float64) - (np.asarray(x_brightness, np.float64) - cb) ** 2, 0.0)
 
     def freeze(self, reason: str = "manual"):
         """Stop learning: later ``partial_fit`` calls leave the textons (and ``version_``) unchanged."""
@@ -489,7 +572,8 @@ class TextonDictionary(BaseEstimator):
     # ------------------------------------------------------------------ using it
     def label_patches(self, patches: _p.PatchSet, return_d2: bool = False):
         """Nearest texton of each patch: (n,) intp; with ``return_d2`` also the squared feature
-        distance to it, (n,) float64 (from the same product; accurate to ~1e-3)."""
+        distance to it, (n,) float64 (from the same product; accurate to ~1e-3), without the
+        brightness term when brightness is kept (the novelty distance: ``_novelty_distance``)."""
         self._check_fitted()
         if patches.data.shape[0] != self._scorer.shape[1]:
             raise ValueError(f"patches have {patches.data.shape[0]} rows, this dictionary "
@@ -499,16 +583,19 @@ class TextonDictionary(BaseEstimator):
         if not return_d2:
             return labels
         # S now holds the packed scores; the column maximum with its index bits cleared is the
-        # best score s·(x·c - |c|²/2 + B) to 2**-18, and |x - c|² = |x|² - 2 (x·c - |c|²/2).
-        best = (S.view(np.int32).max(axis=0) & np.int32(~((1 << _K_BITS) - 1))).view(np.float32)
+        # best score s·(x·c - |c|²/2 + B) to 2**-(23-b), and |x - c|² = |x|² - 2 (x·c - |c|²/2).
+        b = _k_bits(S.shape[0])
+        best = (S.view(np.int32).max(axis=0) & np.int32(~((1 << b) - 1))).view(np.float32)
         d = self.patch_px ** 2
         data = patches.data.astype(np.float64)
         s = data[d + 1]
         var = np.maximum(s * s - float(self.contrast_eps) ** 2, 0.0)
         x2 = d * var / (s * s)
-        if patches.has_chroma:
+        if patches.n_absolute:
             x2 = x2 + (data[d + 2:] ** 2).sum(axis=0) / (s * s)
         d2 = np.maximum(x2 - 2.0 * (best.astype(np.float64) / s - self._B), 0.0)
+        if self._brightness() is not None:
+            d2 = self._novelty_distance(d2, data[d + 2] / s, labels)
         return labels, d2
 
     def predict_features(self, X: np.ndarray) -> np.ndarray:
@@ -535,15 +622,24 @@ class TextonDictionary(BaseEstimator):
         self._check_fitted()
         return self.histogram_patches(self.sample(image, n_patches, window_px))
 
-    def label_image(self, image: np.ndarray, stride_px: int = 1) -> TextonGrid:
+    def label_image(self, image: np.ndarray, stride_px: int = 1, return_d2: bool = False) -> TextonGrid:
         """Nearest texton of every patch on a grid of step ``stride_px`` (pixels of the pyramid
         level) over the whole image."""
+        return self.label_grid(self.channels(image), stride_px, return_d2)
+
+    def label_grid(self, channels, stride_px: int = 1, return_d2: bool = False) -> TextonGrid:
+        """As :meth:`label_image`, from planes computed by :meth:`channels`."""
         self._check_fitted()
-        luma, chroma_sums = self.channels(image)
+        luma, chroma_sums = channels
         ps, (Hg, Wg), origin = _p.extract_grid(luma, chroma_sums, self.patch_px, int(stride_px),
-                                               self.contrast_eps, self.chroma_scale)
-        return TextonGrid(self.label_patches(ps).reshape(Hg, Wg), int(stride_px), int(self.patch_px),
-                          origin, luma.shape, self.scale)
+                                               self.contrast_eps, self.chroma_scale, self._brightness())
+        if return_d2:
+            labels, d2 = self.label_patches(ps, return_d2=True)
+            d2 = d2.reshape(Hg, Wg)
+        else:
+            labels, d2 = self.label_patches(ps), None
+        return TextonGrid(labels.reshape(Hg, Wg), int(stride_px), int(self.patch_px), origin, luma.shape,
+                          self.scale, d2)
 
     def quantization_error(self, X: np.ndarray) -> float:
         """Mean squared distance of feature vectors to their nearest texton."""
@@ -565,11 +661,13 @@ class TextonDictionary(BaseEstimator):
         self._check_fitted()
         return save_npz(path, "TextonDictionary", self.get_params(),
                         {"textons": self.textons_, "counts": self.counts_, "reservoir": self._reservoir,
+                         "novelty_sample": self._novelty_sample,
                          "snapshot": self._snapshot},
                         {"version": self.version_, "n_patches_seen": self.n_patches_seen_,
                          "n_updates": self.n_updates_, "change": self.change_, "frozen": self.frozen_,
                          "freeze_reason": self.freeze_reason_, "next_check": self._next_check,
-                         "n_calm": self._n_calm, "novelty_d2": self.novelty_d2_})
+                         "n_calm": self._n_calm, "novelty_d2": self.novelty_d2_,
+                         "novelty_stride": self._novelty_stride, "novelty_phase": self._novelty_phase})
 
     @classmethod
     def load(cls, path) -> "TextonDictionary":
@@ -578,6 +676,9 @@ class TextonDictionary(BaseEstimator):
         self._init_state(arrays["textons"])
         self.counts_ = arrays["counts"]
         self._reservoir = arrays["reservoir"].astype(np.float32)
+        self._novelty_sample = arrays.get("novelty_sample", self._reservoir).astype(np.float32)
+        self._novelty_stride = int(sc.get("novelty_stride", 1))
+        self._novelty_phase = int(sc.get("novelty_phase", 0))
         self._snapshot = arrays["snapshot"].astype(np.float32)
         self.version_ = int(sc["version"])
         self.n_patches_seen_ = int(sc["n_patches_seen"])

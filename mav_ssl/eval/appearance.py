@@ -221,13 +221,32 @@ def add_arguments(parser) -> None:
                         help="image pyramid level of the patches (default 1 = half resolution)")
     parser.add_argument("--chroma-scale", type=float, default=4.0,
                         help="chroma difference worth one texton feature unit (default 4)")
-    parser.add_argument("--n-textons", type=int, default=30, help="texton dictionary size (default 30, at most 32)")
+    parser.add_argument("--n-textons", type=int, default=30, help="texton dictionary size (default 30, at most 1024)")
     parser.add_argument("--n-patches", type=int, default=100,
-                        help="random patches per frame and window (default 100)")
+                        help="random patches per frame: dictionary updates and the learner's buffer "
+                             "(and the histograms, with --histogram-stride 0) (default 100)")
+    parser.add_argument("--brightness-scale", type=_positive_or_none, default=3.0,
+                        help="grey levels of patch brightness worth one texton feature unit; 'none' "
+                             "normalises brightness away as the paper (default 3)")
+    parser.add_argument("--nb-var-smoothing", type=float, default=None,
+                        help="Naive Bayes: fraction of the largest histogram-bin variance added to every "
+                             "variance (default: AppearanceSSL's, 0.1)")
+    parser.add_argument("--histogram-stride", type=int, default=3,
+                        help="texton histograms from every patch on a grid of this step (px of the "
+                             "pyramid level); 0 = from --n-patches random patches, as the paper (default 3)")
+
+
+def _positive_or_none(text: str):
+    if text.lower() == "none":
+        return None
+    v = float(text)
+    if not v > 0:
+        raise ValueError(f"expected a positive number or 'none', got {text!r}")
+    return v
 
 
 def run(args) -> dict:
-    from ..appearance.online import AppearanceSSL, training_gate
+    from ..appearance.online import NOVELTY_QUANTILE, AppearanceSSL, training_gate
     from ..appearance.regression import make_regressor
     from ..appearance.textons import TextonDictionary
     from ..sim.render import Renderer
@@ -267,19 +286,25 @@ def run(args) -> dict:
     # --- learning in E1 ---------------------------------------------------------------------------
     D = TextonDictionary(color=args.color, chroma_scale=float(getattr(args, "chroma_scale", 4.0)), pyramid_level=args.pyramid_level,
                          n_textons=int(getattr(args, "n_textons", 30)), n_patches=int(getattr(args, "n_patches", 100)),
+                         brightness_scale=getattr(args, "brightness_scale", 3.0),
+                         novelty_quantile=NOVELTY_QUANTILE,
                          rng=np.random.default_rng(args.seed + 4))
-    S = AppearanceSSL(D, make_regressor(args.regressor))
+    stride = int(getattr(args, "histogram_stride", 3))
+    nb = None
+    if getattr(args, "nb_var_smoothing", None) is not None:
+        from ..appearance.uncertainty import TextonNaiveBayes
+        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=float(args.nb_var_smoothing))
+    S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None)
     n_learn = n_trained = 0
     frozen_at = None
     appearance_ms = []
     hold_rng = np.random.default_rng(args.seed + 5)
-    held = []          # (patches of the whole view, ε*) of the withheld frames
+    held = []          # (image, ε*) of the withheld frames
     for fr in frames("learn", r1):
         gate = training_gate(fr.fit, S.target, S.min_flow_px, S.min_inliers)
         if gate.ok and hold_rng.random() < HOLDOUT_FRACTION:
             # withheld from the learners (the dictionary may still see its patches, unlabelled)
-            if hasattr(D, "textons_"):
-                held.append((D.sample(fr.image, window_px=None), gate.target))
+            held.append((fr.image, gate.target))
             S.update(fr.image, None)
             n_learn += 1
             continue
@@ -298,7 +323,7 @@ def run(args) -> dict:
          f"({D.freeze_reason_}), version {D.version_}; eps_th={S.threshold_:.3f}")
 
     # --- the paper's protocol: random held-out frames of the learning flights ----------------------
-    Hh = np.stack([D.histogram_patches(p) for p, _ in held])
+    Hh = np.stack([S.estimate(img, window_px=None).histogram for img, _ in held])
     yh = np.array([y for _, y in held])
     eh = S.regressor.predict(Hh)
     nrmse_random = float(np.sqrt(np.mean((eh - yh) ** 2)) / np.ptp(yh)) if np.ptp(yh) > 0 else None
@@ -348,6 +373,8 @@ def run(args) -> dict:
         "learner": {"kind": type(reg).__name__, "heldout_nrmse": getattr(reg, "heldout_nrmse_", None),
                     "heldout_rmse_px": getattr(reg, "heldout_rmse_", None), "alpha": getattr(reg, "alpha_", None)},
         "dictionary": {"method": D.method, "color": D.color, "n_textons": D.n_textons, "patch_px": D.patch_px,
+                       "brightness_scale": D.brightness_scale, "chroma_scale": D.chroma_scale,
+                       "histogram_stride_px": S.histogram_stride_px,
                        "pyramid_level": D.pyramid_level, "frozen": bool(D.frozen_), "freeze_reason": D.freeze_reason_,
                        "frozen_at_frame": frozen_at, "version": D.version_, "patches_seen": D.n_patches_seen_},
         "frames": {"learn": n_learn, "trained": n_trained, "held_out_random": len(held), "test": test["frames"],
