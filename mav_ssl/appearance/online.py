@@ -274,21 +274,28 @@ class AppearanceSSL:
         # one extraction for both patch sets: training (the flow's field of view, so that q and ε*
         # describe the same area) and estimate (the dictionary's window)
         dense = self.histogram_stride_px is not None
-        ys1, xs1 = (D.random_positions(channels, window_px=self.train_window_px) if self.learning_
-                    else (np.zeros(0, np.intp), np.zeros(0, np.intp)))
-        ys2, xs2 = (np.zeros(0, np.intp), np.zeros(0, np.intp)) if dense else D.random_positions(channels)
-        both = D.extract(channels, np.r_[ys1, ys2], np.r_[xs1, xs2])
-        n1 = ys1.size
-        window = both.take(slice(n1, None))
+        gp = D.grid_patches(channels, int(self.histogram_stride_px)) if dense else None
+        window = None
+        if dense and self.train_window_px is None:
+            # the training patches: random columns of the grid already extracted (one gather less)
+            n_cols = gp[0].n
+            patches = gp[0].take(D._ensure_rng().integers(0, n_cols, int(D.n_patches))) if self.learning_ else None
+        else:
+            ys1, xs1 = (D.random_positions(channels, window_px=self.train_window_px) if self.learning_
+                        else (np.zeros(0, np.intp), np.zeros(0, np.intp)))
+            ys2, xs2 = (np.zeros(0, np.intp), np.zeros(0, np.intp)) if dense else D.random_positions(channels)
+            both = D.extract(channels, np.r_[ys1, ys2], np.r_[xs1, xs2])
+            n1 = ys1.size
+            window = both.take(slice(n1, None))
+            patches = both.take(slice(0, n1))
         grid = None
         if self.learning_:
-            patches = both.take(slice(0, n1))
             if not getattr(D, "frozen_", False):
                 D.partial_fit_patches(patches)
             h_train = None
             if hasattr(D, "textons_"):
                 if dense:   # labelled after the update: the labels of the current dictionary
-                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True)
+                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True, grid_patches=gp)
                     h_train = _grid_histogram_and_familiarity(D, grid, self.train_window_px)[0]
                 else:
                     h_train = D.histogram_patches(patches)
@@ -305,7 +312,7 @@ class AppearanceSSL:
         if hasattr(D, "textons_"):
             if dense:
                 if grid is None:
-                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True)
+                    grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True, grid_patches=gp)
                 hf = _grid_histogram_and_familiarity(D, grid, D.window_px)
             else:
                 hf = _histogram_and_familiarity(D, window)

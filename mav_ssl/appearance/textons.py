@@ -81,7 +81,7 @@ def _k_bits(n_rows: int) -> int:
     return max(1, (int(n_rows) - 1).bit_length())
 
 
-def _argmax_positive_packed(S: np.ndarray) -> np.ndarray:
+def _argmax_positive_packed(S: np.ndarray, return_max: bool = False):
     """Row index of the maximum of each column of a *positive* float32 ``S`` (K, n); S is
     overwritten.
 
@@ -97,7 +97,11 @@ def _argmax_positive_packed(S: np.ndarray) -> np.ndarray:
     I = S.view(np.int32)
     np.bitwise_and(I, np.int32(~((1 << b) - 1)), out=I)
     np.bitwise_or(I, np.arange(S.shape[0], dtype=np.int32)[:, None], out=I)
-    return np.bitwise_and(I.max(axis=0), np.int32((1 << b) - 1)).astype(np.intp)
+    top = I.max(axis=0)
+    if return_max:   # the column maxima with their index bits cleared, as float32
+        return (np.bitwise_and(top, np.int32((1 << b) - 1)).astype(np.intp),
+                np.bitwise_and(top, np.int32(~((1 << b) - 1))).view(np.float32))
+    return np.bitwise_and(top, np.int32((1 << b) - 1)).astype(np.intp)
 
 
 @dataclass(frozen=True, eq=False)
@@ -579,23 +583,21 @@ class TextonDictionary(BaseEstimator):
             raise ValueError(f"patches have {patches.data.shape[0]} rows, this dictionary "
                              f"({self.color}, {self.patch_px} px) expects {self._scorer.shape[1]}")
         S = self._scorer @ patches.data
-        labels = _argmax_positive_packed(S)
         if not return_d2:
-            return labels
-        # S now holds the packed scores; the column maximum with its index bits cleared is the
-        # best score s·(x·c - |c|²/2 + B) to 2**-(23-b), and |x - c|² = |x|² - 2 (x·c - |c|²/2).
-        b = _k_bits(S.shape[0])
-        best = (S.view(np.int32).max(axis=0) & np.int32(~((1 << b) - 1))).view(np.float32)
+            return _argmax_positive_packed(S)
+        # the column maximum with its index bits cleared is the best score s·(x·c - |c|²/2 + B)
+        # to 2**-(23-b), and |x - c|² = |x|² - 2 (x·c - |c|²/2)
+        labels, best = _argmax_positive_packed(S, return_max=True)
         d = self.patch_px ** 2
-        data = patches.data.astype(np.float64)
-        s = data[d + 1]
+        extra = patches.data[d:].astype(np.float64)    # mean, contrast, absolute features
+        s = extra[1]
         var = np.maximum(s * s - float(self.contrast_eps) ** 2, 0.0)
         x2 = d * var / (s * s)
         if patches.n_absolute:
-            x2 = x2 + (data[d + 2:] ** 2).sum(axis=0) / (s * s)
+            x2 = x2 + (extra[2:] ** 2).sum(axis=0) / (s * s)
         d2 = np.maximum(x2 - 2.0 * (best.astype(np.float64) / s - self._B), 0.0)
         if self._brightness() is not None:
-            d2 = self._novelty_distance(d2, data[d + 2] / s, labels)
+            d2 = self._novelty_distance(d2, extra[2] / s, labels)
         return labels, d2
 
     def predict_features(self, X: np.ndarray) -> np.ndarray:
@@ -627,12 +629,19 @@ class TextonDictionary(BaseEstimator):
         level) over the whole image."""
         return self.label_grid(self.channels(image), stride_px, return_d2)
 
-    def label_grid(self, channels, stride_px: int = 1, return_d2: bool = False) -> TextonGrid:
-        """As :meth:`label_image`, from planes computed by :meth:`channels`."""
-        self._check_fitted()
+    def grid_patches(self, channels, stride_px: int = 1):
+        """All patches on the grid of step ``stride_px`` (:func:`~mav_ssl.appearance.patches.extract_grid`
+        with this dictionary's settings): ``(PatchSet, (Hg, Wg), origin_yx_px)``."""
         luma, chroma_sums = channels
-        ps, (Hg, Wg), origin = _p.extract_grid(luma, chroma_sums, self.patch_px, int(stride_px),
-                                               self.contrast_eps, self.chroma_scale, self._brightness())
+        return _p.extract_grid(luma, chroma_sums, self.patch_px, int(stride_px), self.contrast_eps,
+                               self.chroma_scale, self._brightness())
+
+    def label_grid(self, channels, stride_px: int = 1, return_d2: bool = False, grid_patches=None) -> TextonGrid:
+        """As :meth:`label_image`, from planes computed by :meth:`channels` (and, if given, the
+        :meth:`grid_patches` of them at this stride)."""
+        self._check_fitted()
+        luma = channels[0]
+        ps, (Hg, Wg), origin = grid_patches if grid_patches is not None else self.grid_patches(channels, stride_px)
         if return_d2:
             labels, d2 = self.label_patches(ps, return_d2=True)
             d2 = d2.reshape(Hg, Wg)
