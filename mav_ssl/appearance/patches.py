@@ -263,15 +263,14 @@ def extract_grid(luma: np.ndarray, chroma_sums: np.ndarray | None, patch_px: int
     s = int(stride_px)
     p = int(patch_px)
     d = p * p
-    buf = np.empty((n_rows(p, chroma_sums is not None, brightness_scale), Hg, Wg), np.float32)
-    # One row of the patch matrix per offset (dy, dx) inside the patch: a shifted, strided view of
-    # the image.  Split into s×s polyphase planes first so every copy reads contiguous rows.
-    phases = [[np.ascontiguousarray(luma[y0 + a::s, x0 + b::s]) for b in range(s)] for a in range(s)]
-    for dy in range(p):
-        for dx in range(p):
-            ph = phases[dy % s][dx % s]
-            buf[dy * p + dx] = ph[dy // s: dy // s + Hg, dx // s: dx // s + Wg]
-    buf = buf.reshape(buf.shape[0], -1)
+    buf = np.empty((n_rows(p, chroma_sums is not None, brightness_scale), Hg * Wg), np.float32)
+    # Row dy*p + dx of the patch matrix is the image shifted by (dy, dx) and sampled every s pixels:
+    # one read-only strided view (p, p, Hg, Wg) of the image, copied once.
+    luma = np.ascontiguousarray(luma)
+    rs = luma.strides[0]
+    view = np.lib.stride_tricks.as_strided(luma[y0:, x0:], shape=(p, p, Hg, Wg),
+                                           strides=(rs, 1, s * rs, s), writeable=False)
+    buf[:d] = view.reshape(d, Hg * Wg)
     sl = (slice(y0, y0 + s * (Hg - 1) + 1, s), slice(x0, x0 + s * (Wg - 1) + 1, s))
     cs = None if chroma_sums is None else np.stack([c[sl].reshape(-1) for c in chroma_sums])
     luma_p = buf[:d]
