@@ -157,6 +157,14 @@ def test_nearest_texton_kernel_matches_brute_force(color, brightness):
     clear = (srt[:, 1] - srt[:, 0]) > 8 * 2.0 ** -18 * (D._B + srt[:, 1])
     assert clear.mean() > 0.98
     np.testing.assert_array_equal(got[clear], brute[clear])
+    # and the distance it reports: to that texton, without the brightness term when kept
+    _, d2_got = D.label_patches(ps, return_d2=True)
+    keep = np.ones(X.shape[1], bool)
+    if brightness is not None:
+        keep[36] = False
+    ref = ((X[:, keep] - C[got][:, keep]) ** 2).sum(1)
+    # the packed maximum keeps the score s·(x·c - |c|²/2 + B) to 2**-18 of itself (< 2B): d² to 4·2**-18·B
+    np.testing.assert_allclose(d2_got, ref, rtol=1e-5, atol=4 * 2.0 ** -18 * D._B)
 
 
 @pytest.mark.parametrize("color,stride,brightness", [("gray", 1, None), ("gray", 3, None), ("yuv", 2, None),

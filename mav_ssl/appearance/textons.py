@@ -366,7 +366,9 @@ class TextonDictionary(BaseEstimator):
         self._next_check = int(self.check_patches)
         self._n_calm = 0
         self._reservoir = np.empty((0, self.textons_.shape[1]), np.float32)
+        self._reservoir_ring = None
         self._novelty_sample = np.empty((0, self.textons_.shape[1]), np.float32)
+        self._novelty_store = None
         self._novelty_stride = 1
         self._novelty_phase = 0
         self.novelty_d2_ = float("inf")
@@ -507,16 +509,38 @@ class TextonDictionary(BaseEstimator):
         # patches are ~20 frames: whatever happened to be in view then set the novelty threshold.)
         st = self._novelty_stride
         first = (-self._novelty_phase) % st
-        self._novelty_sample = np.concatenate([self._novelty_sample, X[first::st]], axis=0)
+        new = X[first::st]
+        n0 = self._novelty_sample.shape[0]
+        store = getattr(self, "_novelty_store", None)
+        if store is None or store.shape[0] < n0 + new.shape[0]:   # amortised growth, no copy per frame
+            store = np.empty((max(2 * (n0 + new.shape[0]), 256), X.shape[1]), np.float32)
+            store[:n0] = self._novelty_sample
+            self._novelty_store = store
+        store[n0:n0 + new.shape[0]] = new
+        self._novelty_sample = store[:n0 + new.shape[0]]
         self._novelty_phase = (self._novelty_phase + X.shape[0]) % st
         while self._novelty_sample.shape[0] > size:
-            self._novelty_sample = self._novelty_sample[::2].copy()
+            kept = self._novelty_sample[::2].copy()
+            store[:kept.shape[0]] = kept
+            self._novelty_sample = store[:kept.shape[0]]
             self._novelty_stride *= 2
             self._novelty_phase %= self._novelty_stride
 
     def _update_reservoir(self, X: np.ndarray, size: int = 2000):
-        # the latest patches seen: the check asks whether *current* inputs change label
-        self._reservoir = np.concatenate([self._reservoir, X], axis=0)[-size:]
+        # the latest patches seen (a ring, in no particular order): the check asks whether
+        # *current* inputs change label
+        X = X[-size:]
+        ring = getattr(self, "_reservoir_ring", None)
+        if ring is None or ring.shape != (size, X.shape[1]):
+            ring = np.empty((size, X.shape[1]), np.float32)
+            n0 = min(self._reservoir.shape[0], size)
+            ring[:n0] = self._reservoir[-n0:] if n0 else ring[:0]
+            self._reservoir_ring, self._ring_n, self._ring_head = ring, n0, n0 % size
+        idx = (self._ring_head + np.arange(X.shape[0])) % size
+        ring[idx] = X
+        self._ring_head = int((self._ring_head + X.shape[0]) % size)
+        self._ring_n = min(self._ring_n + X.shape[0], size)
+        self._reservoir = ring[: self._ring_n]
 
     def _convergence_check(self):
         R = self._reservoir
@@ -551,8 +575,8 @@ class TextonDictionary(BaseEstimator):
         went from 0.66 to 0.97).  Pattern and chroma tell a new surface."""
         if self._brightness() is None:
             return d2
-        cb = self.textons_[labels, self.patch_px ** 2].astype(np.float64)
-        return np.maximum(np.asarray(d2, np.float64) - (np.asarray(x_brightness, np.float64) - cb) ** 2, 0.0)
+        cb = self.textons_[labels, self.patch_px ** 2]
+        return np.maximum(d2 - (x_brightness - cb) ** 2, 0.0)
 
     def freeze(self, reason: str = "manual"):
         """Stop learning: later ``partial_fit`` calls leave the textons (and ``version_``) unchanged."""
@@ -576,7 +600,7 @@ class TextonDictionary(BaseEstimator):
     # ------------------------------------------------------------------ using it
     def label_patches(self, patches: _p.PatchSet, return_d2: bool = False):
         """Nearest texton of each patch: (n,) intp; with ``return_d2`` also the squared feature
-        distance to it, (n,) float64 (from the same product; accurate to ~1e-3), without the
+        distance to it, (n,) float32 (from the same product; accurate to ~1e-3), without the
         brightness term when brightness is kept (the novelty distance: ``_novelty_distance``)."""
         self._check_fitted()
         if patches.data.shape[0] != self._scorer.shape[1]:
@@ -589,13 +613,14 @@ class TextonDictionary(BaseEstimator):
         # to 2**-(23-b), and |x - c|² = |x|² - 2 (x·c - |c|²/2)
         labels, best = _argmax_positive_packed(S, return_max=True)
         d = self.patch_px ** 2
-        extra = patches.data[d:].astype(np.float64)    # mean, contrast, absolute features
+        # float32 throughout: ~1e-3 on a distance that only meets a novelty threshold
+        extra = patches.data[d:]                       # mean, contrast, absolute features
         s = extra[1]
-        var = np.maximum(s * s - float(self.contrast_eps) ** 2, 0.0)
-        x2 = d * var / (s * s)
+        inv_s2 = 1.0 / (s * s)
+        x2 = d * np.maximum(s * s - np.float32(self.contrast_eps) ** 2, 0.0) * inv_s2
         if patches.n_absolute:
-            x2 = x2 + (extra[2:] ** 2).sum(axis=0) / (s * s)
-        d2 = np.maximum(x2 - 2.0 * (best.astype(np.float64) / s - self._B), 0.0)
+            x2 += np.einsum("ij,ij->j", extra[2:], extra[2:]) * inv_s2
+        d2 = np.maximum(x2 - 2.0 * (best / s - np.float32(self._B)), 0.0)
         if self._brightness() is not None:
             d2 = self._novelty_distance(d2, extra[2] / s, labels)
         return labels, d2
