@@ -186,6 +186,8 @@ def test_save_load(tmp_path):
     np.testing.assert_allclose(T.regressor.predict(H), S.regressor.predict(H))
     np.testing.assert_allclose(T.classifier.predict_proba(H), S.classifier.predict_proba(H))
     assert T.threshold_ == S.threshold_ and T.fitted
+    np.testing.assert_array_equal(T.evidence_ref_, S.evidence_ref_)
+    assert [T.frame_familiarity(h) for h in H] == [S.frame_familiarity(h) for h in H]
     img = _frame(rng)[0]
     np.testing.assert_array_equal(T.dictionary.label_image(img, 2).labels, S.dictionary.label_image(img, 2).labels)
     np.testing.assert_allclose(T.roughness_map(img).values, S.roughness_map(img).values)
@@ -268,3 +270,20 @@ def test_grid_histograms_learn_the_relation_better_than_random_patches():
         truth = np.array([0.06 + 1.2 * f for _, f in test])
         errs[stride] = float(np.sqrt(np.mean((pred - truth) ** 2)))
     assert errs[3] < 0.8 * errs[None], errs
+
+
+def test_frame_familiarity_ranks_a_histogram_against_the_training_frames():
+    S, rng = _trained(n_frames=300)
+    S.refit()                                   # reference and classifier from the same buffer
+    H = np.stack(S._buf.hist)
+    ev = S.classifier.log_evidence(H)
+    # typical training frames are familiar; below the alpha-quantile familiarity falls linearly
+    assert S.frame_familiarity(H[int(np.argmax(ev))]) == 1.0
+    assert S.frame_familiarity(H[int(np.argmin(ev))]) <= 1.0 / (len(ev) * S.evidence_alpha) + 1e-12
+    # a texton combination no training frame had: all mass on the two rarest textons
+    rare = np.argsort(H.mean(axis=0))[:2]
+    h = np.zeros(H.shape[1])
+    h[rare] = 0.5
+    assert S.frame_familiarity(h) == 0.0
+    est = S._estimate((h, 1.0), False, "")      # every patch familiar, the combination is not
+    assert est.entropy_bits == pytest.approx(1.0) and est.entropy_nb_bits < 0.5

@@ -131,3 +131,21 @@ def test_binned_nb_equals_a_histogram_density_reference():
     # online: the first batch fixes the bins, later ones add counts
     online = TextonNaiveBayes(kind="binned", n_bins=8).partial_fit(X[:150], y[:150]).partial_fit(X[150:], y[150:])
     assert online.bin_count_.sum() == X.size
+
+
+@pytest.mark.parametrize("fit_prior", [False, True])
+def test_log_evidence_is_the_equal_prior_mixture_density(fit_prior):
+    rng = np.random.default_rng(4)
+    X = np.r_[rng.normal(0.2, 0.05, (80, 5)), rng.normal(0.4, 0.08, (40, 5))]
+    y = np.r_[np.zeros(80, int), np.ones(40, int)]
+    nb = TextonNaiveBayes(kind="gaussian", var_smoothing=0.1, fit_prior=fit_prior).fit(X, y)
+    Q = rng.normal(0.3, 0.2, (7, 5))
+    proba, ev = nb.proba_and_log_evidence(Q)
+    np.testing.assert_allclose(proba, nb.predict_proba(Q), atol=1e-12)
+    # closed form: 0.5 N(q | class 0) + 0.5 N(q | class 1), diagonal Gaussians with the smoothed variances
+    eps = 0.1 * X.var(axis=0).max()
+    dens = []
+    for c in (0, 1):
+        mu, var = X[y == c].mean(0), X[y == c].var(0) + eps
+        dens.append(np.exp(-0.5 * (((Q - mu) ** 2) / var).sum(1)) / np.sqrt(np.prod(2 * np.pi * var)))
+    np.testing.assert_allclose(ev, np.log(0.5 * dens[0] + 0.5 * dens[1]), rtol=1e-9)

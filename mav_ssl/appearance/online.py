@@ -55,7 +55,7 @@ __all__ = ["AppearanceSSL", "AppearanceEstimate", "TrainingGate", "training_gate
 TARGETS = ("roughness_px", "roughness_rel")
 
 
-NOVELTY_QUANTILE = 0.9   # of the default dictionary; docs/appearance.md says how it was chosen
+NOVELTY_QUANTILE = 0.99   # of the default dictionary
 
 
 def default_dictionary(rng=None) -> TextonDictionary:
@@ -136,13 +136,15 @@ def _histogram_and_familiarity(D: TextonDictionary, patches: PatchSet) -> tuple[
     return texton_histogram(labels, int(D.n_textons)), float(np.mean(d2 <= D.novelty_d2_))
 
 
-def _grid_histogram_and_familiarity(D: TextonDictionary, grid, window_px) -> tuple[np.ndarray, float]:
-    """Texton distribution and familiar fraction of the grid patches inside ``window_px``."""
+def _grid_histogram_and_familiarity(D: TextonDictionary, grid, window_px, familiarity: bool = True):
+    """Texton distribution and familiar fraction (None unless ``familiarity``) of the grid
+    patches inside ``window_px``."""
     rows, cols = grid.window_cells(window_px)
-    labels, d2 = grid.labels[rows, cols], grid.d2[rows, cols]
+    labels = grid.labels[rows, cols]
     if labels.size == 0:
         raise ValueError(f"no grid patch lies inside the window {window_px}")
-    return texton_histogram(labels.ravel(), int(D.n_textons)), float(np.mean(d2 <= D.novelty_d2_))
+    h = texton_histogram(labels.ravel(), int(D.n_textons))
+    return h, (float(np.mean(grid.d2[rows, cols] <= D.novelty_d2_)) if familiarity else None)
 
 
 class _Buffer:
@@ -191,21 +193,26 @@ class AppearanceSSL:
     min_inliers : int, default 0
     threshold : "otsu" or float — ε̂_th of the Naive Bayes classes (target units)
     nb_labels : "prediction" (paper) or "flow"
-    discount_unfamiliar : bool, default True — discount the posterior by the familiar fraction
+    discount_unfamiliar : bool, default True — discount the posterior by the familiar fraction of
+        the patches times the frame's familiarity (:meth:`frame_familiarity`)
+    evidence_alpha : float, default 0.01 — frame familiarity: histograms less typical than this
+        fraction of the training frames count as partly unfamiliar (0 = off)
     buffer_frames : int, default 4000
     refit_every : int, default 50 — trustworthy frames between threshold / Naive Bayes refits
     min_train : int, default 20 — stored frames needed before the first fit
     concurrent : bool, default False
     train_window_px : (w, h) or None, default None (whole image)
-    histogram_stride_px : int or None, default 3
+    histogram_stride_px : int or None, default 4
         How a window's texton distribution is measured.  An int: from *every* patch on a grid of
-        this step (pixels of the dictionary's pyramid level; 3 with the default dictionary is a
-        6 px step, ~2000 patches over a 320 × 240 frame), labelled once per frame.  None: from the
-        dictionary's ``n_patches`` random patches, as the paper.  The grid removes the sampling
-        noise of 100 patches over 30 bins (on ``eval appearance`` it lowers the held-out error by
-        about a fifth) and costs one labelling of the frame.  The buffer still keeps
-        ``n_patches`` random raw patches per frame: after the dictionary changes, the stored
-        histograms are recomputed from those.
+        this step (pixels of the dictionary's pyramid level; 4 with the default dictionary is an
+        8 px step, ~1100 patches over a 320 × 240 frame, ~270 in the central window), labelled once
+        per frame.  None: from the dictionary's ``n_patches`` random patches, as the paper.  The
+        grid removes the sampling noise of 100 patches over 30 bins (on ``eval appearance`` it
+        lowers the held-out error by about a fifth).  Step 3 (~2000 patches) was a little more
+        accurate on the development flights but costs 0.1 ms more, over the 1.5 ms budget of the
+        textons stage.  The buffer still keeps ``n_patches`` random raw patches per frame (random
+        columns of the grid): after the dictionary changes, the stored histograms are recomputed
+        from those.
     map_window_px, map_stride_px : dense map window (full-resolution px, default 50 as the paper) and
         grid step (px of the dictionary's pyramid level, default 3: with the default dictionary a
         50 × 50 window then averages 7 × 7 = 49 patches — the paper's 50 — and the map has a 6 px step)
@@ -214,8 +221,8 @@ class AppearanceSSL:
 
     def __init__(self, dictionary=None, regressor=None, classifier=None, target="roughness_px",
                  min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="prediction",
-                 discount_unfamiliar=True, buffer_frames=4000, refit_every=50, min_train=20,
-                 concurrent=False, train_window_px=None, histogram_stride_px=3, map_window_px=50, map_stride_px=3,
+                 discount_unfamiliar=True, evidence_alpha=0.01, buffer_frames=4000, refit_every=50, min_train=20,
+                 concurrent=False, train_window_px=None, histogram_stride_px=4, map_window_px=50, map_stride_px=3,
                  rng=None):
         if target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
@@ -232,6 +239,7 @@ class AppearanceSSL:
         self.threshold = threshold
         self.nb_labels = nb_labels
         self.discount_unfamiliar = bool(discount_unfamiliar)
+        self.evidence_alpha = float(evidence_alpha)
         self.refit_every = int(refit_every)
         self.min_train = int(min_train)
         self.concurrent = bool(concurrent)
@@ -296,7 +304,7 @@ class AppearanceSSL:
             if hasattr(D, "textons_"):
                 if dense:   # labelled after the update: the labels of the current dictionary
                     grid = D.label_grid(channels, int(self.histogram_stride_px), return_d2=True, grid_patches=gp)
-                    h_train = _grid_histogram_and_familiarity(D, grid, self.train_window_px)[0]
+                    h_train = _grid_histogram_and_familiarity(D, grid, self.train_window_px, familiarity=False)[0]
                 else:
                     h_train = D.histogram_patches(patches)
             if gate.ok:
@@ -385,7 +393,25 @@ class AppearanceSSL:
             src = y if self.nb_labels == "flow" else pred
             cls = (src > self.threshold_).astype(int)
             self.classifier.fit(H, cls)
+            if self._nb_ready():
+                # how typical the training histograms are of the model: the reference for a new
+                # frame's familiarity (frame_familiarity)
+                self.evidence_ref_ = np.sort(self.classifier.log_evidence(H))
         self._since_refit = 0
+
+    def frame_familiarity(self, h: np.ndarray, log_evidence: float | None = None) -> float:
+        """1 if the histogram ``h`` is as typical of the Naive Bayes' training data as all but the
+        least typical ``evidence_alpha`` of its training frames, falling linearly to 0 for a
+        histogram less typical than every one of them: ``min(1, F(log p(h)) / alpha)`` with F the
+        training frames' distribution of log-evidence.  A new ground or light gives texton
+        combinations that no training frame had, even when each patch matches some texton.
+        ``log_evidence``: log p(h) if already computed."""
+        ref = getattr(self, "evidence_ref_", None)
+        if ref is None or ref.size == 0 or not self.evidence_alpha:
+            return 1.0
+        ev = float(self.classifier.log_evidence(h[None])[0]) if log_evidence is None else float(log_evidence)
+        rank = np.searchsorted(ref, ev) / ref.size
+        return float(min(1.0, rank / float(self.evidence_alpha)))
 
     def _estimate(self, hf, trained: bool, train_reason: str) -> AppearanceEstimate:
         D = self.dictionary
@@ -402,10 +428,13 @@ class AppearanceSSL:
         eps = float(self.regressor.predict(h[None])[0])
         p1 = H = H_nb = nan
         if self._nb_ready():
-            q1 = float(self.classifier.predict_proba(h[None])[0, 1])
+            proba, ev = self.classifier.proba_and_log_evidence(h[None])
+            q1 = float(proba[0, 1])
             H_nb = binary_entropy_bits(q1)
-            # discounted_posterior for two classes and an even prior, in scalar math
-            p1 = familiar * q1 + (1.0 - familiar) * 0.5 if self.discount_unfamiliar else q1
+            # discounted_posterior for two classes and an even prior, in scalar math; familiar:
+            # the patches' (each matches a texton) times the frame's (a combination seen before)
+            f = familiar * self.frame_familiarity(h, float(ev[0]))
+            p1 = f * q1 + (1.0 - f) * 0.5 if self.discount_unfamiliar else q1
             H = binary_entropy_bits(p1)
         return AppearanceEstimate(eps, p1, H, H_nb, h, familiar, trained, train_reason, phase,
                                   version != self._fit_version, version, self.n_train, True)
@@ -444,13 +473,15 @@ class AppearanceSSL:
                 self.classifier.save(d / "classifier.npz")
         params = dict(target=self.target, min_flow_px=self.min_flow_px, min_inliers=self.min_inliers,
                       threshold=self.threshold, nb_labels=self.nb_labels,
-                      discount_unfamiliar=self.discount_unfamiliar, refit_every=self.refit_every,
+                      discount_unfamiliar=self.discount_unfamiliar, evidence_alpha=self.evidence_alpha,
+                      refit_every=self.refit_every,
                       min_train=self.min_train, concurrent=self.concurrent,
                       train_window_px=self.train_window_px, histogram_stride_px=self.histogram_stride_px,
                       map_window_px=self.map_window_px, map_stride_px=self.map_stride_px,
                       buffer_frames=self._buf.capacity,
                       regressor_kind=type(self.regressor).__name__)
-        save_npz(d / "ssl.npz", "AppearanceSSL", params, {},
+        ref = getattr(self, "evidence_ref_", None)
+        save_npz(d / "ssl.npz", "AppearanceSSL", params, {} if ref is None else {"evidence_ref": ref},
                  {"threshold": self.threshold_, "fit_version": self._fit_version})
         return d
 
@@ -459,7 +490,7 @@ class AppearanceSSL:
         """Load what :meth:`save` wrote.  The loaded model estimates at once and keeps learning
         online from the next trustworthy frames (its buffer starts empty)."""
         d = Path(directory)
-        params, _, sc = load_npz(d / "ssl.npz", "AppearanceSSL")
+        params, arrays, sc = load_npz(d / "ssl.npz", "AppearanceSSL")
         kind = params.pop("regressor_kind")
         D = TextonDictionary.load(d / "dictionary.npz")
         reg_cls = {"LinearRoughnessRegressor": LinearRoughnessRegressor,
@@ -468,5 +499,7 @@ class AppearanceSSL:
         nb = TextonNaiveBayes.load(d / "classifier.npz") if (d / "classifier.npz").exists() else None
         self = cls(D, reg, nb, **params)
         self.threshold_ = float(sc["threshold"])
+        if "evidence_ref" in arrays:
+            self.evidence_ref_ = np.asarray(arrays["evidence_ref"], np.float64)
         self._fit_version = int(sc["fit_version"]) if reg is not None else -1
         return self

@@ -250,6 +250,25 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
             + (self.theta_ ** 2 * self._gauss_inv_var).sum(axis=1)[None, :]
         return self._gauss_const[None, :] - 0.5 * d2 + log_prior
 
+    def log_evidence(self, X) -> np.ndarray:
+        """log p(q) under the model with equal class priors, (n,): how typical each histogram is of
+        what the classifier learnt from, whatever its class."""
+        return self.proba_and_log_evidence(X)[1]
+
+    def proba_and_log_evidence(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_proba` and :meth:`log_evidence` from one likelihood evaluation."""
+        jll = self._joint_log_likelihood(X)
+        m = jll.max(axis=1, keepdims=True)
+        e = np.exp(jll - m)
+        z = e.sum(axis=1, keepdims=True)
+        ev = (m + np.log(z))[:, 0]
+        if self.fit_prior:   # evidence with the equal prior, whatever the classifier uses
+            lp = np.log(self.class_count_ / self.class_count_.sum())
+            j0 = jll - lp + _LOG_HALF
+            m0 = j0.max(axis=1)
+            ev = m0 + np.log(np.exp(j0 - m0[:, None]).sum(axis=1))
+        return e / z, ev
+
     def predict_proba(self, X) -> np.ndarray:
         """Posterior (n, 2): column 1 is p(obstacle | q)."""
         jll = self._joint_log_likelihood(X)

@@ -231,7 +231,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--nb-var-smoothing", type=float, default=None,
                         help="Naive Bayes: fraction of the largest histogram-bin variance added to every "
                              "variance (default: AppearanceSSL's, 0.1)")
-    parser.add_argument("--histogram-stride", type=int, default=3,
+    parser.add_argument("--histogram-stride", type=int, default=4,
                         help="texton histograms from every patch on a grid of this step (px of the "
                              "pyramid level); 0 = from --n-patches random patches, as the paper (default 3)")
 
@@ -289,7 +289,7 @@ def run(args) -> dict:
                          brightness_scale=getattr(args, "brightness_scale", 3.0),
                          novelty_quantile=NOVELTY_QUANTILE,
                          rng=np.random.default_rng(args.seed + 4))
-    stride = int(getattr(args, "histogram_stride", 3))
+    stride = int(getattr(args, "histogram_stride", 4))
     nb = None
     if getattr(args, "nb_var_smoothing", None) is not None:
         from ..appearance.uncertainty import TextonNaiveBayes
