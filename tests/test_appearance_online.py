@@ -139,13 +139,16 @@ def test_a_changed_dictionary_recomputes_the_training_histograms():
     img, frac = _frame(rng)
     S.update(img, Fit(_roughness(frac, rng)))
     assert S._fit_version == D.version_   # ... and refitted once it settles
-    # the stored histograms are those of the stored patches under the new dictionary
+    # every stored histogram is now of the new dictionary: those made under an older one were
+    # recomputed from the frame's stored patches; the frame learnt after freezing kept its own
     buf = S._buf
+    assert set(buf.version) == {D.version_}
     P = buf.all_patches(D.patch_px)
     n = buf.luma[0].shape[1]
-    for i in (0, len(buf) // 2, len(buf) - 1):
+    for i in (0, len(buf) // 2):               # made before the unfreeze
         sl = P.take(np.arange(i * n, (i + 1) * n))
         np.testing.assert_allclose(buf.hist[i], texton_histogram(D.label_patches(sl), D.n_textons))
+    assert S.estimate(img, window_px=None).histogram == pytest.approx(buf.hist[-1], abs=1e-12)
 
 
 def test_concurrent_mode_learns_before_the_dictionary_freezes():

@@ -157,24 +157,27 @@ class _Buffer:
         self.luma: list[np.ndarray] = []     # (d, n) uint8 — exact: grey levels are integers
         self.extra: list[np.ndarray] = []    # (2 or 4, n) float32: mean, contrast (, chroma) rows
         self.hist: list[np.ndarray | None] = []
+        self.version: list[int] = []         # dictionary version each histogram was made with
         self.y: list[float] = []
 
     def __len__(self):
         return len(self.y)
 
-    def add(self, patches: PatchSet, hist, y: float):
+    def add(self, patches: PatchSet, hist, y: float, version: int = -1):
         d = patches.patch_px ** 2
         self.luma.append(patches.data[:d].astype(np.uint8))
         self.extra.append(patches.data[d:].copy())
         self.hist.append(hist)
+        self.version.append(int(version) if hist is not None else -1)
         self.y.append(float(y))
         if len(self.y) > self.capacity:
-            for lst in (self.luma, self.extra, self.hist, self.y):
+            for lst in (self.luma, self.extra, self.hist, self.version, self.y):
                 del lst[0]
 
-    def all_patches(self, patch_px: int) -> PatchSet:
-        return PatchSet(np.concatenate([np.concatenate([a.astype(np.float32), b], axis=0)
-                                        for a, b in zip(self.luma, self.extra)], axis=1), patch_px)
+    def all_patches(self, patch_px: int, idx=None) -> PatchSet:
+        idx = range(len(self.y)) if idx is None else idx
+        return PatchSet(np.concatenate([np.concatenate([self.luma[i].astype(np.float32), self.extra[i]], axis=0)
+                                        for i in idx], axis=1), patch_px)
 
 
 class AppearanceSSL:
@@ -308,7 +311,7 @@ class AppearanceSSL:
                 else:
                     h_train = D.histogram_patches(patches)
             if gate.ok:
-                self._buf.add(patches, h_train, gate.target)
+                self._buf.add(patches, h_train, gate.target, int(getattr(D, "version_", -1)))
                 trained = True
                 train_reason = ""
                 self._since_refit += 1
@@ -369,11 +372,17 @@ class AppearanceSSL:
         buf = self._buf
         if len(buf) == 0 or not hasattr(D, "textons_"):
             return self
-        labels = D.label_patches(buf.all_patches(D.patch_px)).reshape(len(buf), -1)   # one product
-        K = int(D.n_textons)
-        rows = K * np.arange(len(buf))[:, None]
-        counts = np.bincount((labels + rows).ravel(), minlength=len(buf) * K).reshape(len(buf), K)
-        buf.hist = list(counts / float(labels.shape[1]))
+        # only histograms made with another dictionary version are recomputed (from the raw
+        # patches kept); the others, grid histograms included, are already right
+        stale = [i for i, v in enumerate(buf.version) if v != D.version_]
+        if stale:
+            labels = D.label_patches(buf.all_patches(D.patch_px, stale)).reshape(len(stale), -1)   # one product
+            K = int(D.n_textons)
+            rows = K * np.arange(len(stale))[:, None]
+            counts = np.bincount((labels + rows).ravel(), minlength=len(stale) * K).reshape(len(stale), K)
+            for i, h in zip(stale, counts / float(labels.shape[1])):
+                buf.hist[i] = h
+                buf.version[i] = int(D.version_)
         self.regressor.fit(np.stack(buf.hist), np.asarray(buf.y))
         self._fit_version = D.version_
         self._refit_classes()
