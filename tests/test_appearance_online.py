@@ -187,7 +187,8 @@ def test_save_load(tmp_path):
     T = AppearanceSSL.load(tmp_path / "m")
     H = np.stack([S.estimate(_frame(rng)[0], window_px=None).histogram for _ in range(20)])
     np.testing.assert_allclose(T.regressor.predict(H), S.regressor.predict(H))
-    np.testing.assert_allclose(T.classifier.predict_proba(H), S.classifier.predict_proba(H))
+    np.testing.assert_array_equal(T.nb_groups_, S.nb_groups_)
+    np.testing.assert_allclose(T.classifier.predict_proba(T.nb_features(H)), S.classifier.predict_proba(S.nb_features(H)))
     assert T.threshold_ == S.threshold_ and T.fitted
     np.testing.assert_array_equal(T.evidence_ref_, S.evidence_ref_)
     assert [T.frame_familiarity(h) for h in H] == [S.frame_familiarity(h) for h in H]
@@ -279,7 +280,7 @@ def test_frame_familiarity_ranks_a_histogram_against_the_training_frames():
     S, rng = _trained(n_frames=300)
     S.refit()                                   # reference and classifier from the same buffer
     H = np.stack(S._buf.hist)
-    ev = S.classifier.log_evidence(H)
+    ev = S.classifier.log_evidence(S.nb_features(H))
     # typical training frames are familiar; below the alpha-quantile familiarity falls linearly
     assert S.frame_familiarity(H[int(np.argmax(ev))]) == 1.0
     assert S.frame_familiarity(H[int(np.argmin(ev))]) <= 1.0 / (len(ev) * S.evidence_alpha) + 1e-12
@@ -290,3 +291,23 @@ def test_frame_familiarity_ranks_a_histogram_against_the_training_frames():
     assert S.frame_familiarity(h) == 0.0
     est = S._estimate((h, 1.0), False, "")      # every patch familiar, the combination is not
     assert est.entropy_bits == pytest.approx(1.0) and est.entropy_nb_bits < 0.5
+
+
+def test_naive_bayes_sees_the_textons_grouped_by_learnt_roughness():
+    S, rng = _trained(n_frames=300)
+    S.refit()                          # groups are re-derived from the learner at each class refit
+    K, G = S.dictionary.n_textons, S.nb_groups
+    g = S.nb_groups_
+    assert g.shape == (K,) and set(g) == set(range(G))
+    w = S.regressor.texton_weights()
+    # groups are quantile bins of the weights: every texton of a group weighs at most as much as
+    # every texton of the next
+    for k in range(G - 1):
+        assert w[g == k].max() <= w[g == k + 1].min()
+    H = np.stack(S._buf.hist[:20])
+    F = S.nb_features(H)
+    np.testing.assert_allclose(F, np.stack([H[:, g == k].sum(axis=1) for k in range(G)], axis=1))
+    np.testing.assert_allclose(F.sum(axis=1), 1.0)
+    # with no grouping the Naive Bayes sees the distribution itself
+    S2, _ = _trained(n_frames=300, nb_groups=None)
+    assert S2.nb_features(H) is H and S2.classifier.n_features_in_ == K

@@ -200,6 +200,13 @@ class AppearanceSSL:
         the patches times the frame's familiarity (:meth:`frame_familiarity`)
     evidence_alpha : float, default 0.01 — frame familiarity: histograms less typical than this
         fraction of the training frames count as partly unfamiliar (0 = off)
+    nb_groups : int or None, default 6 — the Naive Bayes sees the texton distribution coarsened to
+        this many groups of textons of similar learnt roughness weight (quantile bins of the linear
+        learner's per-texton weights, re-derived at every class refit); None = all K bins, as the
+        paper.  Thirty correlated bins are a poor fit for its independence assumption, and its
+        classes are a threshold on a weighted sum of them: on the development flights the
+        disagreement with the learner's class fell from 0.078 to 0.040 (3 groups: 0.055).  A
+        non-linear learner (kNN) has no per-texton weights: the Naive Bayes then sees all bins.
     buffer_frames : int, default 4000
     refit_every : int, default 50 — trustworthy frames between threshold / Naive Bayes refits
     min_train : int, default 20 — stored frames needed before the first fit
@@ -224,7 +231,7 @@ class AppearanceSSL:
 
     def __init__(self, dictionary=None, regressor=None, classifier=None, target="roughness_px",
                  min_flow_px=1.0, min_inliers=0, threshold="otsu", nb_labels="prediction",
-                 discount_unfamiliar=True, evidence_alpha=0.01, buffer_frames=4000, refit_every=50, min_train=20,
+                 discount_unfamiliar=True, evidence_alpha=0.01, nb_groups=6, buffer_frames=4000, refit_every=50, min_train=20,
                  concurrent=False, train_window_px=None, histogram_stride_px=4, map_window_px=50, map_stride_px=3,
                  rng=None):
         if target not in TARGETS:
@@ -243,6 +250,9 @@ class AppearanceSSL:
         self.nb_labels = nb_labels
         self.discount_unfamiliar = bool(discount_unfamiliar)
         self.evidence_alpha = float(evidence_alpha)
+        if nb_groups is not None and int(nb_groups) < 2:
+            raise ValueError(f"nb_groups must be None or >= 2, got {nb_groups!r}")
+        self.nb_groups = nb_groups
         self.refit_every = int(refit_every)
         self.min_train = int(min_train)
         self.concurrent = bool(concurrent)
@@ -363,7 +373,7 @@ class AppearanceSSL:
             self._refit_classes()
         elif np.isfinite(self.threshold_):
             src = y if self.nb_labels == "flow" else float(self.regressor.predict(h[None])[0])
-            self.classifier.partial_fit(h[None], [int(src > self.threshold_)])
+            self.classifier.partial_fit(self.nb_features(h[None]), [int(src > self.threshold_)])
 
     def refit(self):
         """Recompute the stored histograms with the current dictionary, refit the learner on them,
@@ -401,12 +411,35 @@ class AppearanceSSL:
         if np.isfinite(self.threshold_):
             src = y if self.nb_labels == "flow" else pred
             cls = (src > self.threshold_).astype(int)
-            self.classifier.fit(H, cls)
+            self._set_nb_groups()
+            self.classifier.fit(self.nb_features(H), cls)
             if self._nb_ready():
                 # how typical the training histograms are of the model: the reference for a new
                 # frame's familiarity (frame_familiarity)
-                self.evidence_ref_ = np.sort(self.classifier.log_evidence(H))
+                self.evidence_ref_ = np.sort(self.classifier.log_evidence(self.nb_features(H)))
         self._since_refit = 0
+
+    def _set_nb_groups(self):
+        """Group the textons for the Naive Bayes by their learnt roughness weight (``nb_groups``)."""
+        G = int(self.nb_groups or 0)
+        if G and hasattr(self.regressor, "texton_weights"):
+            w = self.regressor.texton_weights()
+            edges = np.quantile(w, np.linspace(0.0, 1.0, G + 1)[1:-1])
+            self.nb_groups_ = np.digitize(w, edges)          # (K,) group of each texton, 0 = smoothest
+        else:
+            self.nb_groups_ = None
+        self._nb_matrix = None
+
+    def nb_features(self, H: np.ndarray) -> np.ndarray:
+        """What the Naive Bayes sees of texton distributions ``H`` (n, K): with ``nb_groups`` the
+        mass of each group of textons, (n, G); else ``H`` itself."""
+        g = getattr(self, "nb_groups_", None)
+        if g is None:
+            return H
+        M = getattr(self, "_nb_matrix", None)
+        if M is None:
+            M = self._nb_matrix = np.eye(int(self.nb_groups))[g]      # (K, G) one-hot
+        return H @ M
 
     def frame_familiarity(self, h: np.ndarray, log_evidence: float | None = None) -> float:
         """1 if the histogram ``h`` is as typical of the Naive Bayes' training data as all but the
@@ -418,7 +451,7 @@ class AppearanceSSL:
         ref = getattr(self, "evidence_ref_", None)
         if ref is None or ref.size == 0 or not self.evidence_alpha:
             return 1.0
-        ev = float(self.classifier.log_evidence(h[None])[0]) if log_evidence is None else float(log_evidence)
+        ev = float(self.classifier.log_evidence(self.nb_features(h[None]))[0]) if log_evidence is None else float(log_evidence)
         rank = np.searchsorted(ref, ev) / ref.size
         return float(min(1.0, rank / float(self.evidence_alpha)))
 
@@ -437,7 +470,7 @@ class AppearanceSSL:
         eps = float(self.regressor.predict(h[None])[0])
         p1 = H = H_nb = nan
         if self._nb_ready():
-            proba, ev = self.classifier.proba_and_log_evidence(h[None])
+            proba, ev = self.classifier.proba_and_log_evidence(self.nb_features(h[None]))
             q1 = float(proba[0, 1])
             H_nb = binary_entropy_bits(q1)
             # discounted_posterior for two classes and an even prior, in scalar math; familiar:
@@ -483,14 +516,19 @@ class AppearanceSSL:
         params = dict(target=self.target, min_flow_px=self.min_flow_px, min_inliers=self.min_inliers,
                       threshold=self.threshold, nb_labels=self.nb_labels,
                       discount_unfamiliar=self.discount_unfamiliar, evidence_alpha=self.evidence_alpha,
+                      nb_groups=self.nb_groups,
                       refit_every=self.refit_every,
                       min_train=self.min_train, concurrent=self.concurrent,
                       train_window_px=self.train_window_px, histogram_stride_px=self.histogram_stride_px,
                       map_window_px=self.map_window_px, map_stride_px=self.map_stride_px,
                       buffer_frames=self._buf.capacity,
                       regressor_kind=type(self.regressor).__name__)
-        ref = getattr(self, "evidence_ref_", None)
-        save_npz(d / "ssl.npz", "AppearanceSSL", params, {} if ref is None else {"evidence_ref": ref},
+        arrays = {}
+        if getattr(self, "evidence_ref_", None) is not None:
+            arrays["evidence_ref"] = self.evidence_ref_
+        if getattr(self, "nb_groups_", None) is not None:
+            arrays["nb_groups"] = self.nb_groups_
+        save_npz(d / "ssl.npz", "AppearanceSSL", params, arrays,
                  {"threshold": self.threshold_, "fit_version": self._fit_version})
         return d
 
@@ -510,5 +548,7 @@ class AppearanceSSL:
         self.threshold_ = float(sc["threshold"])
         if "evidence_ref" in arrays:
             self.evidence_ref_ = np.asarray(arrays["evidence_ref"], np.float64)
+        if "nb_groups" in arrays:
+            self.nb_groups_ = np.asarray(arrays["nb_groups"], np.intp)
         self._fit_version = int(sc["fit_version"]) if reg is not None else -1
         return self

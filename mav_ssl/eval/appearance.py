@@ -327,7 +327,7 @@ def run(args) -> dict:
     yh = np.array([y for _, y in held])
     eh = S.regressor.predict(Hh)
     nrmse_random = float(np.sqrt(np.mean((eh - yh) ** 2)) / np.ptp(yh)) if np.ptp(yh) > 0 else None
-    nb_random = float(np.mean((S.classifier.predict_proba(Hh)[:, 1] > 0.5) != (eh > S.threshold_)))
+    nb_random = float(np.mean((S.classifier.predict_proba(S.nb_features(Hh))[:, 1] > 0.5) != (eh > S.threshold_)))
 
     # --- tests ------------------------------------------------------------------------------------
     inter = union = 0
