@@ -299,8 +299,7 @@ class AppearanceSSL:
         window = None
         if dense and self.train_window_px is None:
             # the training patches: random columns of the grid already extracted (one gather less)
-            n_cols = gp[0].n
-            patches = gp[0].take(D._ensure_rng().integers(0, n_cols, int(D.n_patches))) if self.learning_ else None
+            patches = D.random_columns(gp[0]) if self.learning_ else None
         else:
             ys1, xs1 = (D.random_positions(channels, window_px=self.train_window_px) if self.learning_
                         else (np.zeros(0, np.intp), np.zeros(0, np.intp)))

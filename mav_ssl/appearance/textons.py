@@ -435,6 +435,11 @@ class TextonDictionary(BaseEstimator):
                                 self._level_window(self.window_px if window_px == "default" else window_px))
         return _p.sample_positions(win, self.patch_px, int(n_patches or self.n_patches), self._ensure_rng())
 
+    def random_columns(self, patches: _p.PatchSet, n_patches: int | None = None) -> _p.PatchSet:
+        """``n_patches`` (default ``self.n_patches``) patches drawn at random, with replacement as
+        :meth:`random_positions` draws positions, from already extracted ``patches`` (e.g. a grid)."""
+        return patches.take(self._ensure_rng().integers(0, patches.n, int(n_patches or self.n_patches)))
+
     def extract(self, channels, ys, xs) -> _p.PatchSet:
         """The patches with top-left corners ``(ys, xs)`` (pixels of the pyramid level)."""
         luma, chroma_sums = channels
