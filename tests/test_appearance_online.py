@@ -187,7 +187,7 @@ def test_save_load(tmp_path):
     T = AppearanceSSL.load(tmp_path / "m")
     H = np.stack([S.estimate(_frame(rng)[0], window_px=None).histogram for _ in range(20)])
     np.testing.assert_allclose(T.regressor.predict(H), S.regressor.predict(H))
-    np.testing.assert_array_equal(T.nb_groups_, S.nb_groups_)
+    np.testing.assert_array_equal(T.nb_projection_, S.nb_projection_)
     np.testing.assert_allclose(T.classifier.predict_proba(T.nb_features(H)), S.classifier.predict_proba(S.nb_features(H)))
     assert T.threshold_ == S.threshold_ and T.fitted
     np.testing.assert_array_equal(T.evidence_ref_, S.evidence_ref_)
@@ -294,7 +294,7 @@ def test_frame_familiarity_ranks_a_histogram_against_the_training_frames():
 
 
 def test_naive_bayes_sees_the_textons_grouped_by_learnt_roughness():
-    S, rng = _trained(n_frames=300)
+    S, rng = _trained(n_frames=300, nb_groups=6, nb_decorrelate=False)
     S.refit()                          # groups are re-derived from the learner at each class refit
     K, G = S.dictionary.n_textons, S.nb_groups
     g = S.nb_groups_
@@ -309,5 +309,26 @@ def test_naive_bayes_sees_the_textons_grouped_by_learnt_roughness():
     np.testing.assert_allclose(F, np.stack([H[:, g == k].sum(axis=1) for k in range(G)], axis=1))
     np.testing.assert_allclose(F.sum(axis=1), 1.0)
     # with no grouping the Naive Bayes sees the distribution itself
-    S2, _ = _trained(n_frames=300, nb_groups=None)
+    S2, _ = _trained(n_frames=300, nb_groups=None, nb_decorrelate=False)
     assert S2.nb_features(H) is H and S2.classifier.n_features_in_ == K
+
+
+def test_decorrelated_naive_bayes_features_are_uncorrelated_within_each_class():
+    for groups in (None, 6):
+        S, rng = _trained(n_frames=300, nb_groups=groups)
+        S.refit()
+        H = np.stack(S._buf.hist)
+        cls = S.regressor.predict(H) > S.threshold_
+        assert 0 < cls.sum() < len(cls)
+        F = S.nb_features(H)
+        Q = H if groups is None else H @ np.eye(groups)[S.nb_groups_]     # the texton or group masses
+        # they sum to one: that direction carries nothing and is dropped
+        assert F.shape[1] <= Q.shape[1] - 1 and S.classifier.n_features_in_ == F.shape[1]
+        Fc = np.concatenate([F[cls == c] - F[cls == c].mean(axis=0) for c in (False, True)])
+        C = Fc.T @ Fc / len(Fc)
+        off = C - np.diag(np.diag(C))
+        assert np.abs(off).max() <= 1e-9 * np.abs(np.diag(C)).max()
+        # ... and it is a rotation of the masses: the same distances between frames
+        d_q = np.linalg.norm(Q[:50, None] - Q[None, :50], axis=-1)
+        d_f = np.linalg.norm(F[:50, None] - F[None, :50], axis=-1)
+        np.testing.assert_allclose(d_f, d_q, atol=1e-6)

@@ -48,6 +48,29 @@ def test_gaussian_nb_equals_sklearn_and_online_merge_is_exact():
     np.testing.assert_allclose(online.var_, ours.var_, atol=1e-12)
 
 
+def test_tied_gaussian_nb_in_the_within_class_eigenbasis_is_fishers_lda():
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(5, 5))
+    cov = A @ A.T + 0.1 * np.eye(5)                  # strongly correlated features, one covariance
+    y = (rng.random(600) < 0.3).astype(int)          # unequal classes
+    X = rng.multivariate_normal(np.zeros(5), cov, 600) + np.outer(y, rng.normal(size=5))
+    Xc = np.concatenate([X[y == c] - X[y == c].mean(axis=0) for c in (0, 1)])
+    _, V = np.linalg.eigh(Xc.T @ Xc / len(Xc))       # uncorrelated within each class in this basis
+    lda = LinearDiscriminantAnalysis(solver="lsqr").fit(X, y)
+    ours = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-15, tied_variance=True, fit_prior=True).fit(X @ V, y)
+    np.testing.assert_allclose(ours.predict_proba(X @ V), lda.predict_proba(X), atol=1e-9)
+    # with equal priors (the default) only the offset of the log-odds moves, by the prior's
+    eq = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-15, tied_variance=True).fit(X @ V, y)
+    lo = lambda P: np.log(P[:, 1] / P[:, 0])
+    np.testing.assert_allclose(lo(eq.predict_proba(X @ V)), lo(lda.predict_proba(X)) - np.log(y.mean() / (1 - y.mean())),
+                               atol=1e-7)
+    # untied, the same features give another (quadratic) classifier
+    untied = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-15, fit_prior=True).fit(X @ V, y)
+    assert np.abs(untied.predict_proba(X @ V) - lda.predict_proba(X)).max() > 1e-3
+
+
 def test_fit_prior_uses_the_label_counts():
     rng = np.random.default_rng(2)
     X, y = _two_class_histograms(rng, n=300)
@@ -68,10 +91,11 @@ def test_nb_needs_both_classes_and_valid_labels():
 def test_save_load(tmp_path):
     rng = np.random.default_rng(3)
     X, y = _two_class_histograms(rng)
-    for kind in ("multinomial", "gaussian"):
-        nb = TextonNaiveBayes(kind=kind).fit(X, y)
-        nb.save(tmp_path / f"{kind}.npz")
-        back = TextonNaiveBayes.load(tmp_path / f"{kind}.npz")
+    for kind, tied in (("multinomial", False), ("gaussian", False), ("gaussian", True)):
+        nb = TextonNaiveBayes(kind=kind, tied_variance=tied).fit(X, y)
+        nb.save(tmp_path / f"{kind}{tied}.npz")
+        back = TextonNaiveBayes.load(tmp_path / f"{kind}{tied}.npz")
+        assert back.tied_variance == tied
         np.testing.assert_allclose(back.predict_proba(X), nb.predict_proba(X))
 
 

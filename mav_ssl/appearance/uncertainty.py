@@ -120,6 +120,11 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
         scores its classifier ("without considering the class prior").
     n_bins : int, default 10
         Binned: bins per feature.
+    tied_variance : bool, default False
+        Gaussian: one variance per feature for both classes (the pooled within-class variance)
+        instead of one per class.  On features that are uncorrelated within each class (see
+        ``AppearanceSSL(nb_decorrelate=True)``) the classifier is then Fisher's linear
+        discriminant: its log-odds are linear in the features, as the learner's class is.
 
     Attributes
     ----------
@@ -128,13 +133,14 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
     """
 
     def __init__(self, kind="multinomial", n_patches=100, alpha=1.0, var_smoothing=1e-9, fit_prior=False,
-                 n_bins=10):
+                 n_bins=10, tied_variance=False):
         self.kind = kind
         self.n_patches = n_patches
         self.alpha = alpha
         self.var_smoothing = var_smoothing
         self.fit_prior = fit_prior
         self.n_bins = n_bins
+        self.tied_variance = tied_variance
 
     def _init(self, m):
         if self.kind not in KINDS:
@@ -159,8 +165,10 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
         return X
 
     def fit(self, X, y):
-        X = self._check_X(X)
-        self._init(X.shape[1])
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2:
+            raise ValueError(f"X must be (n, m), got shape={X.shape}")
+        self._init(X.shape[1])        # a refit may see another number of features
         return self.partial_fit(X, y)
 
     def partial_fit(self, X, y, classes=None):
@@ -239,7 +247,10 @@ class TextonNaiveBayes(ClassifierMixin, BaseEstimator):
             n = self.class_count_[:, None]
             mu = (n * self.theta_).sum(0) / n.sum()
             total_var = (n * (self.var_ + self.theta_ ** 2)).sum(0) / n.sum() - mu ** 2
-            var = self.var_ + max(float(self.var_smoothing) * float(total_var.max()), 1e-300)
+            var = self.var_
+            if self.tied_variance:   # the pooled within-class variance, for both classes
+                var = np.broadcast_to((n * self.var_).sum(0) / n.sum(), self.var_.shape)
+            var = var + max(float(self.var_smoothing) * float(total_var.max()), 1e-300)
             self._gauss_inv_var = 1.0 / var
             self._gauss_const = -0.5 * np.sum(np.log(2 * np.pi * var), axis=1)
             self._gauss_cache_n = self.class_count_.sum()

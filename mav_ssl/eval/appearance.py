@@ -22,7 +22,7 @@ ground truth; only this scorer reads it.  Then, with learning off, it is tested 
   learners (the paper splits its frames 80/20 at random): ``nrmse_test_random_frames``,
   ``nb_error_e1_random_frames``.  Neighbouring frames are near-duplicates, so this is optimistic;
   it is reported to compare with the paper, the held-out passes are the real test.
-* **hover frames** (``HOVER_S`` s at each of 14 obstacles and 14 clear spots, no lateral motion, so
+* **hover frames** (``HOVER_S`` s at each of the 39 obstacles and 14 clear spots, no lateral motion, so
   flow says nothing): ``hover_auc`` = ROC AUC of ε̂ of the central 160 × 120 window for "obstacles
   cover more than ``COVER_MIN`` of that window" (renderer truth); ``hover_auc_flow`` is the same
   score for ε* on the hover frames whose flow fit is valid at all (usually few).
@@ -231,6 +231,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--nb-var-smoothing", type=float, default=None,
                         help="Naive Bayes: fraction of the largest histogram-bin variance added to every "
                              "variance (default: AppearanceSSL's, 0.1)")
+    parser.add_argument("--nb-plain", action="store_true",
+                        help="Naive Bayes on the plain group masses, not decorrelated (AppearanceSSL nb_decorrelate=False)")
     parser.add_argument("--histogram-stride", type=int, default=4,
                         help="texton histograms from every patch on a grid of this step (px of the "
                              "pyramid level); 0 = from --n-patches random patches, as the paper (default 3)")
@@ -265,7 +267,11 @@ def run(args) -> dict:
     learn_targets = [ob1[i] for i in rng.permutation(len(ob1))[: 12 if quick else len(ob1)]] + list(CLEAR_SPOTS_E1[:3 if quick else 5])
     test_idx = rng.permutation(len(ob1))[: 6 if quick else len(ob1)]
     test_targets = [ob1[i] for i in test_idx] + list(CLEAR_SPOTS_E1[5:6 if quick else 8])
-    hover_idx = rng.choice(len(ob1), 4 if quick else 14, replace=False)
+    # every obstacle, as the test passes: a random 14 of the 39 made hover_auc a property of the
+    # draw (how many 0.3-0.8 m decks it took) more than of the model
+    # (the draw is made either way, so that the later flights of a seed stay what they were)
+    hover_draw = rng.choice(len(ob1), 4 if quick else 14, replace=False)
+    hover_idx = hover_draw if quick else np.arange(len(ob1))
     hover_spots = [ob1[i] for i in hover_idx] + list(CLEAR_SPOTS_E1[: 4 if quick else 14])
     e2_idx = rng.choice(len(ob2), 4 if quick else 12, replace=False)
     e2_targets = [ob2[i] for i in e2_idx] + list(CLEAR_SPOTS_E2[: 1 if quick else 3])
@@ -294,7 +300,8 @@ def run(args) -> dict:
     if getattr(args, "nb_var_smoothing", None) is not None:
         from ..appearance.uncertainty import TextonNaiveBayes
         nb = TextonNaiveBayes(kind="gaussian", var_smoothing=float(args.nb_var_smoothing))
-    S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None)
+    S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None,
+                      nb_decorrelate=not getattr(args, "nb_plain", False))
     n_learn = n_trained = 0
     frozen_at = None
     appearance_ms = []
