@@ -10,9 +10,10 @@ true-positive rate (ground pixels called ground / ground pixels) and false-posit
 pooled pixel rates. "Beats" is decided on J.
 
 Every parameter is chosen on the training images only (:mod:`mav_ssl.surfaces.selection`,
-3-fold cross-validation): the world model's merge radius; then the MRF's weighting, β and c on
-that world model; then the motion weights κ_g, κ_o; and the Gibbs annealing schedule by the energy
-it reaches on 8 training images. The test images are used for the figures and nothing else.
+3-fold cross-validation): the segmentation's k (each candidate runs the whole selection, the best
+MRF CV J is kept); the world model's merge radius; then the MRF's weighting, β, c and obstacle bias
+on that world model; the motion cue enters at its Bayes weight (learnt log-likelihood ratio / 2,
+nothing chosen); and the Gibbs annealing schedule by the energy it reaches on 8 training images. The test images are used for the figures and nothing else.
 
 Methods: ``world_model`` (nearest Gaussian, no MRF), ``mrf`` (graph cut), ``mrf_gibbs`` (the
 paper's annealed Gibbs sampler on the same energy), ``mrf_motion`` (with the ground-plane motion
@@ -243,9 +244,9 @@ def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndar
 
 
 #: smaller grids for --quick (structure tests): the same code paths, fewer candidates
-QUICK_GRID = dict(radii=(1.0,), caps=(64,), weightings=("area",), betas=(0.25, 1.0), edge_cs=(0.0, 0.1),
-                  kappas_obstacle=(0.0, 4.0), kappas_ground=(0.0,))
-FULL_GRID = dict(radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
+QUICK_GRID = dict(seg_scales=(70.0,), radii=(1.0,), caps=(64,), weightings=("area",), betas=(0.25, 1.0), edge_cs=(0.0, 0.1),
+                  biases=(0.0, 0.5), kappas_obstacle=(0.0, 4.0), kappas_ground=(0.0,))
+FULL_GRID = dict(seg_scales=(70.0, 40.0), biases=(0.0, 0.125, 0.25, 0.5, 1.0), radii=(1.0, 2.0), caps=(64,), weightings=("area", "paper"), betas=(0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0),
                  edge_cs=(0.0, 0.025, 0.05, 0.1, 0.2, 0.4), kappas_obstacle=(0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0),
                  kappas_ground=(0.0, 1.0, 2.0, 4.0))
 
@@ -263,7 +264,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     from ..surfaces.gaussians import GaussianSet
     from ..surfaces.mrf import energy, gibbs_anneal
     from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model, labelled_gaussians
-    from ..surfaces.selection import SCHEDULES, image_counts, select_annealing, select_parameters, summarise
+    from ..surfaces.selection import SCHEDULES, _best, image_counts, select_annealing, select_parameters, summarise
     from ..surfaces.world_model import WorldModel
 
     grid = dict(FULL_GRID if grid is None else grid)
@@ -275,18 +276,36 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     t["render"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     source = "odometry" if scenario_name == "corridor" else "flowfit"
-    clf0 = SurfaceClassifier(WorldModel(), defaults)
-    fr_train = [clf0.describe(p.image0, p.north_deg0) for p in train]
-    fr_test = [clf0.describe(p.image0, p.north_deg0) for p in test]
-    cues_train = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_train)]
-    cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
     masks_train = [p.ground0 for p in train]
-    t["describe_and_motion"] = time.perf_counter() - t1
+    seg_scales = tuple(grid.pop("seg_scales", (defaults.seg_scale,)))
+    t["describe_and_motion"] = 0.0
+    t["selection"] = 0.0
 
     # -- parameters, on the training images only ---------------------------------------------
+    # the segmentation's k too: each candidate describes the training images and runs the whole
+    # selection; the one whose MRF has the best CV J is kept (ties: the first listed)
+    cands = {}
+    for k_seg in seg_scales:
+        t1 = time.perf_counter()
+        p_seg = replace(defaults, seg_scale=float(k_seg))
+        clf0 = SurfaceClassifier(WorldModel(), p_seg)
+        fr_k = [clf0.describe(p.image0, p.north_deg0) for p in train]
+        cues_k = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_k)]
+        t["describe_and_motion"] += time.perf_counter() - t1
+        t1 = time.perf_counter()
+        lab_k = [labelled_gaussians(f, m) for f, m in zip(fr_k, masks_train)]
+        sel_k = select_parameters(fr_k, masks_train, [c for c, _ in cues_k], labelled=lab_k, n_folds=n_folds, params=p_seg, **grid)
+        t["selection"] += time.perf_counter() - t1
+        cands[float(k_seg)] = (sel_k, fr_k, cues_k, lab_k)
+    seg_cv = {k: c[0].cv_J["mrf"] for k, c in cands.items()}
+    k_best = _best(seg_cv)
+    sel, fr_train, cues_train, labelled = cands[k_best]
     t1 = time.perf_counter()
-    labelled = [labelled_gaussians(f, m) for f, m in zip(fr_train, masks_train)]
-    sel = select_parameters(fr_train, masks_train, [c for c, _ in cues_train], labelled=labelled, n_folds=n_folds, **grid)
+    clf0 = SurfaceClassifier(WorldModel(), sel.mrf_params)
+    fr_test = [clf0.describe(p.image0, p.north_deg0) for p in test]
+    cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
+    t["describe_and_motion"] += time.perf_counter() - t1
+    t1 = time.perf_counter()
     G = GaussianSet.concat([g for g, _ in labelled])
     L = np.concatenate([lab for _, lab in labelled])
     wm = WorldModel(merge_radius=sel.radius, max_per_label=sel.max_per_label).fit(G, L)
@@ -302,7 +321,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     clf = SurfaceClassifier(wm, params)  # the appearance MRF (mrf, mrf_gibbs)
     params_m = sel.params  # with the motion terms (and the β chosen with them)
     clf_m = SurfaceClassifier(wm, params_m, motion_model=sel.motion_model)
-    t["selection"] = time.perf_counter() - t1
+    t["selection"] += time.perf_counter() - t1
 
     # -- figures -----------------------------------------------------------------------------
     t1 = time.perf_counter()
@@ -311,8 +330,11 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         "selection": {
             "world_model": {"merge_radius": sel.radius, "max_per_label": sel.max_per_label,
                             "n_gaussians": wm.n_gaussians, "cv_J": sel.cv_J["world_model"]},
-            "mrf": {"weighting": params.weighting, "beta": params.beta, "edge_c": params.edge_c, "cv_J": sel.cv_J["mrf"]},
-            "mrf_motion": {"kappa_ground": params_m.kappa_ground, "kappa_obstacle": params_m.kappa_obstacle,
+            "segmentation": {"seg_scale": params.seg_scale, "cv_J_mrf": {f"{k:g}": v for k, v in seg_cv.items()},
+                             "mean_regions_train": float(np.mean([f.superpixels.n for f in fr_train]))},
+            "mrf": {"weighting": params.weighting, "beta": params.beta, "edge_c": params.edge_c,
+                    "obstacle_bias": params.obstacle_bias, "cv_J": sel.cv_J["mrf"]},
+            "mrf_motion": {"motion_weight": grid.get("motion_weight", "bayes"), "kappa_ground": params_m.kappa_ground, "kappa_obstacle": params_m.kappa_obstacle,
                            "kappa_motion": params_m.kappa_motion, "beta": params_m.beta,
                            "motion_log_ratio": None if sel.motion_model is None else np.round(sel.motion_model.log_ratio_, 3).tolist(),
                            "cv_J": sel.cv_J.get("mrf_motion")},
@@ -509,10 +531,11 @@ def run(args) -> dict:
         cam_t, _, tr = make_pairs(name, "train", 4 if quick else 8, seeds[0])
         from ..surfaces.pipeline import fit_world_model
 
-        params = SurfaceParams(weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"], edge_c=sel["mrf"]["edge_c"],
+        params = SurfaceParams(seg_scale=sel["segmentation"]["seg_scale"], weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"],
+                               edge_c=sel["mrf"]["edge_c"], obstacle_bias=sel["mrf"]["obstacle_bias"],
                                kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
                                kappa_motion=sel["mrf_motion"]["kappa_motion"])
-        frs = [SurfaceClassifier(WorldModel()).describe(p.image0, p.north_deg0) for p in tr]
+        frs = [SurfaceClassifier(WorldModel(), params).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})
         source = "odometry" if name == "corridor" else "flowfit"

@@ -5,7 +5,8 @@ One frame (``SurfaceClassifier.classify``):
 1. EGBIS superpixels and their region graph (:mod:`.superpixels`);
 2. colour + Gabor features, per-superpixel means (:mod:`.features`);
 3. nearest world-model Gaussian: λ_i, π_i (:mod:`.world_model`);
-4. MRF field ``h_i = π_i λ_i + κ_g ζ'_i - κ_o o_i`` (the motion cue of :mod:`.motion`, when given:
+4. MRF field ``h_i = π_i λ_i - b + κ_g ζ'_i - κ_o o_i`` (b the obstacle bias: the decision
+   threshold on the appearance evidence; the motion cue of :mod:`.motion`, when given:
    ζ' agreement with the ground's predicted motion, o textured disagreement; κ_g < κ_o because
    agreement is weak evidence — an object close to the ground, or far ahead, moves almost as the
    ground does — while a textured patch that disagrees cannot be ground once the FOE check has
@@ -46,6 +47,11 @@ class SurfaceParams:
 
     seg_scale, seg_sigma, seg_min_size_px, seg_downsample : EGBIS (see ``superpixels.segment``).
     beta : weight of the smoothness term (energy units per edge).
+    obstacle_bias : b, subtracted from every region's field (energy units, before the area
+        scaling, so per mean-sized region): the threshold at which the appearance evidence
+        π_i λ_i calls a region ground. The nearest-Gaussian margin has no term for how often
+        each label is wrong; b > 0 asks for more evidence before calling a region ground.
+        Chosen by cross-validation with β and c.
     edge_c : c of ω = exp(-c u) [1 / (grey levels / px)].
     kappa_ground : weight of the motion agreement ζ' in the field (energy units).
     kappa_obstacle : weight of the motion disagreement o in the field (energy units).
@@ -71,6 +77,7 @@ class SurfaceParams:
     seg_min_size_px: int = 40
     seg_downsample: int = 3
     beta: float = 0.5
+    obstacle_bias: float = 0.0
     edge_c: float = 0.1
     kappa_ground: float = 0.0
     kappa_obstacle: float = 4.0
@@ -137,20 +144,20 @@ class SurfaceMap:
 
 def mrf_problem(frame: RegionFrame, cls: Classification, params: SurfaceParams, motion: MotionCue | None = None,
                 motion_model=None) -> MRFProblem:
-    """The MRF of one frame: field ``h_i = π_i λ_i (+ motion terms)``, weights ``β exp(-c u_ij)``.
+    """The MRF of one frame: field ``h_i = π_i λ_i - b (+ motion terms)``, weights ``β exp(-c u_ij)``.
 
     Parameters
     ----------
     frame : the frame's regions and graph.
     cls : the world model's classification of ``frame.means`` (λ_i, π_i).
-    params : β, c, κ, the confidence cap and the weighting.
+    params : β, c, b, κ, the confidence cap and the weighting.
     motion : the frame's motion cue, or None (an invalid cue is ignored).
     motion_model : optional fitted ``motion_model.MotionLikelihood``; with ``params.kappa_motion``
         > 0 its log ratio L_i enters as ``kappa_motion * L_i / 2``.
     """
     p = params
     pi = np.minimum(cls.confidence, p.confidence_cap)
-    h = pi * cls.label
+    h = pi * cls.label - p.obstacle_bias
     if motion is not None and motion.valid:
         o = np.maximum(motion.inconsistent - p.min_inconsistency, 0.0) / (1.0 - p.min_inconsistency)
         h = h + p.kappa_ground * motion.agreement - p.kappa_obstacle * o

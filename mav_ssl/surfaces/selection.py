@@ -5,15 +5,20 @@ What is chosen, and by what, in this order (each step on top of the previous one
 1. the world model: D-Fusion merge radius R and the number of Gaussians kept per label, by the J
    of the world model alone (nearest Gaussian, no MRF); the MRF then runs on that same world
    model, so "mrf vs world_model" measures what the MRF adds and nothing else;
-2. the MRF's coupling weight β, edge constant c (paper eq. 7) and weighting (the paper's one vote
-   per superpixel, or area-weighted), by the J of the graph-cut result;
-3. how the motion cue enters the field, with the MRF's parameters fixed (κ = 0 is the
-   appearance-only MRF, so it is a candidate): fixed weights κ_g (agreement) and κ_o (textured
-   disagreement), or κ_m times the log-likelihood ratio of (ζ', o) learnt from the labelled
-   regions (:mod:`motion_model`; in the CV it is fitted on the other folds, like the world model);
-* the Gibbs sampler's annealing schedule, by the energy it reaches relative to the exact minimum
-  (the sampler is an optimiser of the same energy; what it should be judged on is the energy).
-
+2. the MRF's coupling weight β, edge constant c (paper eq. 7), weighting (the paper's one vote
+   per superpixel, or area-weighted) and obstacle bias b (the threshold on the appearance
+   evidence, ``SurfaceParams.obstacle_bias``), by the J of the graph-cut result;
+3. the motion cue, on top of that MRF. Default (``motion_weight="bayes"``): the log-likelihood
+   ratio L_i of (ζ', o) learnt from the labelled regions (:mod:`motion_model`; in the CV fitted on
+   the other folds, like the world model) enters at its Bayes weight, h_i += L_i / 2 (κ_m = 1),
+   with everything else as in step 2, and nothing is chosen: the appearance field π_i λ_i is
+   already on the scale of half a log-odds (a logistic fit of the held-out region labels on it
+   has slope 2.0–2.4 per unit, i.e. 1.0–1.2 in the field's units), so adding an independent cue's
+   half log-ratio is what Bayes says, and a weight chosen by CV can only learn what the training
+   images show (in the corridor, where appearance never fails on them, it chose κ = 0).
+   ``motion_weight="cv"`` is the older alternative: fixed weights κ_g (agreement) and κ_o
+   (textured disagreement), or κ_m times the learnt ratio, with β again, by CV J (κ = 0, the
+   appearance-only MRF, is a candidate);
 Score: Youden's J = mean over images of the ground TPR minus mean over images of the ground FPR
 (images without obstacle pixels have no FPR and are left out of its mean), the statistic the
 evaluation reports (as Low & Manzanera's Table I). Each image is classified by a world model
@@ -36,13 +41,15 @@ from .pipeline import RegionFrame, SurfaceParams, labelled_gaussians, mrf_proble
 from .world_model import GROUND, OBSTACLE, WorldModel
 
 __all__ = ["TIE_J", "Selection", "image_counts", "summarise", "held_out_classifications", "select_parameters",
-           "select_annealing", "BETAS", "EDGE_CS", "KAPPAS_OBSTACLE", "KAPPAS_GROUND", "KAPPAS_MOTION", "SCHEDULES"]
+           "select_annealing", "BETAS", "EDGE_CS", "BIASES", "KAPPAS_OBSTACLE", "KAPPAS_GROUND", "KAPPAS_MOTION", "SCHEDULES"]
 
 #: J differences below this are ties (see the module notes)
 TIE_J = 1e-3
 #: default grids (energy units, 1 / (grey levels / px))
 BETAS = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 EDGE_CS = (0.0, 0.025, 0.05, 0.1, 0.2)
+#: obstacle bias b (energy units per mean-sized region; 0 first, so ties keep the unbiased field)
+BIASES = (0.0, 0.125, 0.25, 0.5, 1.0)
 KAPPAS_OBSTACLE = (0.0, 1.0, 2.0, 4.0, 8.0, 16.0)
 KAPPAS_GROUND = (0.0, 1.0)
 KAPPAS_MOTION = (0.25, 0.5, 1.0, 2.0, 4.0)
@@ -58,9 +65,10 @@ class Selection:
     ----------
     radius, max_per_label : the world model's merge radius R and Gaussians kept per label (the
         MRF, with and without the motion cue, runs on that same world model).
-    params : SurfaceParams with the chosen weighting, β, c (and κ_g, κ_o when motion cues were given).
-    scores : JSON-able {"world_model": {"R,max_per_label": J}, "mrf": {"weighting,beta,c": J},
-        "mrf_motion": {"kappa_ground,kappa_obstacle": J}}.
+    params : SurfaceParams with the chosen weighting, β, c, b (and the motion weights when motion
+        cues were given).
+    scores : JSON-able {"world_model": {"R,max_per_label": J}, "mrf": {"weighting,beta,c,bias": J},
+        "mrf_motion": {"kappa...,beta": J}}.
     cv_J : {method: J of the chosen candidate}.
     motion_model : MotionLikelihood fitted on all the training images' valid motion cues (None
         without motion cues); used when ``params.kappa_motion`` > 0.
@@ -172,21 +180,26 @@ def _mrf_mask(frame: RegionFrame, cls, params: SurfaceParams, motion=None, motio
 
 
 def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64,), weightings=("area",), betas=BETAS, edge_cs=EDGE_CS,
+                      biases=BIASES, motion_weight: str = "bayes",
                       kappas_obstacle=KAPPAS_OBSTACLE, kappas_ground=KAPPAS_GROUND, kappas_motion=KAPPAS_MOTION,
                       joint_beta: bool = True, params: SurfaceParams | None = None,
                       model_kw: dict | None = None, n_folds: int = 3, labelled=None, fold_of=None) -> Selection:
-    """Choose R (world model; MRF), β, c and the motion weights by cross-validated J on training images.
+    """Choose R (world model; MRF), β, c, b (and, with ``motion_weight="cv"``, the motion weights) by
+    cross-validated J on training images.
 
     Parameters
     ----------
     frames, masks : labelled training images (RegionFrame, (H, W) bool ground truth).
     motions : optional matching MotionCue per frame (None entries or invalid cues: no motion term);
         without them κ is not chosen and keeps the value in ``params``.
-    radii, caps, weightings, betas, edge_cs, kappas_obstacle, kappas_ground, kappas_motion : candidate
-        grids (caps: the world model's ``max_per_label``; weightings: SurfaceParams.weighting;
-        kappas_motion: weights of the learnt motion log-likelihood ratio, empty to leave it out).
-    joint_beta : with the motion terms, choose β again (over ``betas``) jointly with their weights;
-        False keeps the appearance MRF's β.
+    radii, caps, weightings, betas, edge_cs, biases : candidate grids (caps: the world model's
+        ``max_per_label``; weightings: SurfaceParams.weighting; biases: SurfaceParams.obstacle_bias).
+    motion_weight : "bayes" (the learnt ratio at κ_m = 1 on the step-2 MRF, nothing chosen) or "cv"
+        (the weights below, by CV J).
+    kappas_obstacle, kappas_ground, kappas_motion : ``motion_weight="cv"`` only: candidate fixed
+        weights and weights of the learnt ratio (empty to leave it out).
+    joint_beta : ``motion_weight="cv"`` only: choose β again (over ``betas``) jointly with the
+        motion weights; False keeps the appearance MRF's β.
     params : the other parameters (default SurfaceParams()).
     n_folds, fold_of : the folds (see :func:`held_out_classifications`): ``fold_of`` gives each image's
         fold (spatially blocked folds), else ``n_folds`` interleaved ones.
@@ -194,8 +207,10 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     frames, masks = list(frames), list(masks)
     if not frames or len(frames) != len(masks):
         raise ValueError(f"need as many masks as frames (and at least one), got {len(frames)} and {len(masks)}")
-    if not (len(radii) and len(betas) and len(edge_cs)):
-        raise ValueError("radii, betas and edge_cs must be non-empty")
+    if not (len(radii) and len(betas) and len(edge_cs) and len(biases)):
+        raise ValueError("radii, betas, edge_cs and biases must be non-empty")
+    if motion_weight not in ("bayes", "cv"):
+        raise ValueError(f"motion_weight must be 'bayes' or 'cv', got {motion_weight!r}")
     p0 = params or SurfaceParams()
     held = held_out_classifications(frames, masks, radii, model_kw, n_folds, labelled, caps, fold_of)
 
@@ -203,22 +218,36 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     s_wm = {key: _J([_wm_mask(f, c) for f, c in zip(frames, cls)], masks) for key, cls in held.items()}
     R_wm, cap_wm = _best(s_wm, tiebreak=lambda k: (k[0], -k[1]))
 
-    # 2. the MRF on top of that world model: (weighting, β, c)
+    # 2. the MRF on top of that world model: (weighting, β, c, b)
     cls_best = held[(R_wm, cap_wm)]
     s_mrf = {}
     for wt in weightings:
         for b in betas:
             for c in edge_cs:
-                p = replace(p0, beta=float(b), edge_c=float(c), weighting=wt)
-                s_mrf[(wt, float(b), float(c))] = _J([_mrf_mask(f, k, p) for f, k in zip(frames, cls_best)], masks)
-    wt_m, b_m, c_m = _best(s_mrf)
-    p_m = replace(p0, beta=b_m, edge_c=c_m, weighting=wt_m)
+                for bias in biases:
+                    p = replace(p0, beta=float(b), edge_c=float(c), weighting=wt, obstacle_bias=float(bias))
+                    s_mrf[(wt, float(b), float(c), float(bias))] = _J([_mrf_mask(f, k, p) for f, k in zip(frames, cls_best)], masks)
+    wt_m, b_m, c_m, bias_m = _best(s_mrf)
+    p_m = replace(p0, beta=b_m, edge_c=c_m, weighting=wt_m, obstacle_bias=bias_m)
+    p_mrf = p_m
 
     # 3. the motion weights, with everything else fixed
     s_mot = {}
     motion_model = None
-    cv = {"world_model": s_wm[(R_wm, cap_wm)], "mrf": s_mrf[(wt_m, b_m, c_m)]}
-    if motions is not None:
+    cv = {"world_model": s_wm[(R_wm, cap_wm)], "mrf": s_mrf[(wt_m, b_m, c_m, bias_m)]}
+    if motions is not None and motion_weight == "bayes":
+        motions = list(motions)
+        if len(motions) != len(frames):
+            raise ValueError(f"got {len(motions)} motion cues for {len(frames)} frames")
+        fold_models = _fold_motion_models(frames, masks, motions, n_folds, fold_of)
+        p_m = replace(p_mrf, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=1.0)
+        if any(m is not None for m in fold_models):
+            s_mot[("llr", 1.0, b_m)] = _J([_mrf_mask(f, k, p_m, m, mm) for f, k, m, mm in
+                                           zip(frames, cls_best, motions, fold_models)], masks)
+            cv["mrf_motion"] = s_mot[("llr", 1.0, b_m)]
+        if any(m is not None and m.valid for m in motions):
+            motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
+    elif motions is not None:
         motions = list(motions)
         if len(motions) != len(frames):
             raise ValueError(f"got {len(motions)} motion cues for {len(frames)} frames")
@@ -231,14 +260,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
                     p = replace(p_m, kappa_ground=float(kg), kappa_obstacle=float(ko), beta=b)
                     s_mot[(float(kg), float(ko), b)] = _J([_mrf_mask(f, k, p, m) for f, k, m in zip(frames, cls_best, motions)], masks)
         # the learnt log-likelihood ratio: per fold, fitted on the other folds' labelled regions
-        folds = _folds(len(frames), n_folds, fold_of)
-        fold_models = [None] * len(frames)
-        for j, held_idx in enumerate(folds):
-            rest = [i for f in folds[:j] + folds[j + 1:] for i in f] or held_idx
-            if any(motions[i] is not None and motions[i].valid for i in rest):
-                mm = MotionLikelihood().fit_frames([frames[i] for i in rest], [masks[i] for i in rest], [motions[i] for i in rest])
-                for i in held_idx:
-                    fold_models[i] = mm
+        fold_models = _fold_motion_models(frames, masks, motions, n_folds, fold_of)
         for km in (kappas_motion if any(m is not None for m in fold_models) else ()):
             for b in mbetas:
                 p = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=float(km), beta=b)
@@ -254,12 +276,26 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
             motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
     scores = {
         "world_model": {f"R={R:g},max_per_label={cap}": v for (R, cap), v in s_wm.items()},
-        "mrf": {f"weighting={wt},beta={b:g},c={c:g}": v for (wt, b, c), v in s_mrf.items()},
+        "mrf": {f"weighting={wt},beta={b:g},c={c:g},bias={bi:g}": v for (wt, b, c, bi), v in s_mrf.items()},
         "mrf_motion": {(f"kappa_motion={k[1]:g},beta={k[2]:g}" if k[0] == "llr" else
                         f"kappa_ground={k[0]:g},kappa_obstacle={k[1]:g},beta={k[2]:g}"): v for k, v in s_mot.items()},
     }
     return Selection(radius=float(R_wm), max_per_label=int(cap_wm), params=p_m, scores=scores, cv_J=cv, motion_model=motion_model,
-                     mrf_params=replace(p0, beta=b_m, edge_c=c_m, weighting=wt_m))
+                     mrf_params=p_mrf)
+
+
+def _fold_motion_models(frames, masks, motions, n_folds, fold_of):
+    """Per image, the MotionLikelihood fitted on the other folds' labelled regions (None where
+    those folds have no valid cue)."""
+    folds = _folds(len(frames), n_folds, fold_of)
+    out = [None] * len(frames)
+    for j, held_idx in enumerate(folds):
+        rest = [i for f in folds[:j] + folds[j + 1:] for i in f] or held_idx
+        if any(motions[i] is not None and motions[i].valid for i in rest):
+            mm = MotionLikelihood().fit_frames([frames[i] for i in rest], [masks[i] for i in rest], [motions[i] for i in rest])
+            for i in held_idx:
+                out[i] = mm
+    return out
 
 
 def select_annealing(problems, starts, schedules=SCHEDULES, rng=None):
