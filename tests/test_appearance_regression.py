@@ -52,8 +52,8 @@ def test_partial_fits_in_chunks_equal_one_fit():
     rng = np.random.default_rng(2)
     X = _histograms(rng, 400)
     y = X @ rng.uniform(0, 1, 30)
-    a = LinearRoughnessRegressor(alpha=0.003).fit(X, y)
-    b = LinearRoughnessRegressor(alpha=0.003)
+    a = LinearRoughnessRegressor(alpha=0.003, noise_weighting=False).fit(X, y)
+    b = LinearRoughnessRegressor(alpha=0.003, noise_weighting=False)
     for i in range(0, 400, 33):
         b.partial_fit(X[i:i + 33], y[i:i + 33])
     np.testing.assert_allclose(a.coef_, b.coef_, atol=1e-10)
@@ -119,8 +119,8 @@ def test_knn_equals_sklearn_on_its_buffer():
 def test_save_load_roundtrip(tmp_path, reg):
     rng = np.random.default_rng(8)
     X = _histograms(rng, 300)
-    y = X @ rng.uniform(0, 1, 30)
-    reg.partial_fit(X, y)
+    y = X @ rng.uniform(0, 1, 30) + 0.05 * rng.standard_normal(300)
+    reg.fit(X[:200], y[:200]).partial_fit(X[200:], y[200:])     # the noise model and weights, too
     path = tmp_path / "r.npz"
     reg.save(path)
     back = type(reg).load(path)
@@ -144,3 +144,40 @@ def test_errors_are_clear():
         LinearRoughnessRegressor(solver="lasso").fit(np.eye(3), [1, 2, 3])
     with pytest.raises(ValueError, match="kind"):
         make_regressor("svm")
+
+
+def _heteroscedastic(rng, n=3000, law="linear"):
+    Q = _histograms(rng, n)
+    w_true = np.random.default_rng(99).uniform(0.05, 2.0, 30)      # the same truth for every draw
+    f = Q @ w_true
+    # noise grows with roughness, as ε* does on tall obstacles
+    sigma = 0.02 + 0.3 * f if law == "linear" else 0.01 + 0.5 * f ** 2
+    return Q, f, f + sigma * rng.standard_normal(n)
+
+
+def test_noise_model_recovers_the_residual_law_and_the_weighted_solve_is_weighted_ridge():
+    rng = np.random.default_rng(9)
+    Q, f, y = _heteroscedastic(rng)
+    reg = LinearRoughnessRegressor(alpha=1e-3, buffer_size=len(Q)).fit(Q, y)
+    a, b, floor, scale = reg.noise_
+    # Gaussian noise of std σ has mean |r| = σ·sqrt(2/π)
+    k = np.sqrt(2 / np.pi)
+    assert a == pytest.approx(0.02 * k, abs=0.01) and b == pytest.approx(0.3 * k, rel=0.1)
+    w = reg._bufw[: reg._n_buf]
+    assert w.mean() == pytest.approx(1.0, rel=1e-9)
+    ref = Ridge(alpha=1e-3).fit(Q, y, sample_weight=w)
+    np.testing.assert_allclose(reg.coef_, ref.coef_, atol=1e-8)
+    assert reg.intercept_ == pytest.approx(ref.intercept_, abs=1e-8)
+
+
+@pytest.mark.parametrize("seed", [10, 12])
+def test_noise_weighting_is_more_accurate_under_heteroscedastic_noise(seed):
+    Q, f, y = _heteroscedastic(np.random.default_rng(seed), law="quadratic")
+    Qt, ft, _ = _heteroscedastic(np.random.default_rng(seed + 1), 2000, law="quadratic")
+    low = ft < np.quantile(ft, 0.25)             # where the noise is smallest
+    err = {}
+    for nw in (False, True):
+        p = LinearRoughnessRegressor(alpha=1e-3, buffer_size=len(Q), noise_weighting=nw).fit(Q, y).predict(Qt)
+        err[nw] = (np.sqrt(np.mean((p[low] - ft[low]) ** 2)), np.sqrt(np.mean((p - ft) ** 2)))
+    # weighted least squares is the more efficient estimator here (by 5-12 % with these draws)
+    assert err[True][0] < err[False][0] and err[True][1] < err[False][1], err

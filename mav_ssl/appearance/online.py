@@ -188,9 +188,9 @@ class AppearanceSSL:
     dictionary : TextonDictionary or None (default :func:`default_dictionary`)
     regressor : learner with partial_fit/fit/predict or None (default LinearRoughnessRegressor())
     classifier : TextonNaiveBayes or None (default ``TextonNaiveBayes(kind="gaussian",
-        var_smoothing=0.1)``: a variance floor of a tenth of the widest bin's variance, so that rare
-        textons with near-zero variance do not dominate the likelihood ratio; chosen on development
-        flights, it halved the disagreement with the learner's class on held-out passes)
+        var_smoothing=1e-9, tied_variance=True)``: Gaussian, one variance per feature for both
+        classes; on the decorrelated features of ``nb_decorrelate`` that is Fisher's linear
+        discriminant, whose log-odds are linear in the histogram as the learner's class is)
     target : "roughness_px" (ε*, px/frame, the paper's) or "roughness_rel" (ε* / mean flow)
     min_flow_px : float, default 1.0 — least mean flow (px/frame) of a training frame
     min_inliers : int, default 0
@@ -200,13 +200,12 @@ class AppearanceSSL:
         the patches times the frame's familiarity (:meth:`frame_familiarity`)
     evidence_alpha : float, default 0.01 — frame familiarity: histograms less typical than this
         fraction of the training frames count as partly unfamiliar (0 = off)
-    nb_groups : int or None, default 6 — the Naive Bayes sees the texton distribution coarsened to
-        this many groups of textons of similar learnt roughness weight (quantile bins of the linear
-        learner's per-texton weights, re-derived at every class refit); None = all K bins, as the
-        paper.  Thirty correlated bins are a poor fit for its independence assumption, and its
-        classes are a threshold on a weighted sum of them: on the development flights the
-        disagreement with the learner's class fell from 0.078 to 0.040 (3 groups: 0.055).  A
-        non-linear learner (kNN) has no per-texton weights: the Naive Bayes then sees all bins.
+    nb_groups : int or None, default None — the Naive Bayes sees the texton distribution coarsened
+        to this many groups of textons of similar learnt roughness weight (quantile bins of the
+        linear learner's per-texton weights, re-derived at every class refit); None = all K bins,
+        as the paper.  Grouping helped the per-class-variance classifier on plain bins (development
+        seed 7: disagreement with the learner's class 0.078 → 0.040); with decorrelated features
+        and tied variances all 30 bins do better (0.019 vs 0.027 with 6 groups on seeds 1, 2, 3, 7).
     nb_decorrelate : bool, default True — the Naive Bayes sees those group masses (or bins) in the
         eigenbasis of their pooled within-class covariance, re-derived at every class refit.  The
         masses sum to one, so they are anti-correlated within a class, against the independence
@@ -214,7 +213,8 @@ class AppearanceSSL:
         classes of one shared covariance the naive assumption is then exact), and the null
         direction of the sum-to-one constraint is dropped.  On four development seeds (1, 2, 3, 7,
         the learner's buffer and held-out passes) the disagreement with the learner's class fell
-        from 0.060 to 0.046 on average (6 groups).
+        from 0.060 to 0.046 on average with 6 groups and per-class variances, and to 0.019 with
+        all 30 bins and tied variances (the default classifier), against 0.069 for plain bins.
     buffer_frames : int, default 4000
     refit_every : int, default 50 — trustworthy frames between threshold / Naive Bayes refits
     min_train : int, default 20 — stored frames needed before the first fit

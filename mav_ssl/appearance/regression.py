@@ -53,6 +53,18 @@ def _as_y(y, n) -> np.ndarray:
     return y
 
 
+def _fit_noise_model(pred: np.ndarray, abs_res: np.ndarray) -> tuple[float, float, float, float]:
+    """Least-squares line ``|r| ≈ a + b·max(ε̂, 0)`` of the absolute residuals on the predictions,
+    a floor of a quarter of the median |r| (so no sample gets an unbounded weight), and the scale
+    that gives the buffer's weights a mean of 1.  Returns ``(a, b, floor, scale)``."""
+    p = np.maximum(np.asarray(pred, dtype=np.float64), 0.0)
+    r = np.asarray(abs_res, dtype=np.float64)
+    (a, b), *_ = np.linalg.lstsq(np.c_[np.ones_like(p), p], r, rcond=None)
+    floor = max(0.25 * float(np.median(r)), 1e-12)
+    sigma = np.maximum(a + b * p, floor)
+    return float(a), float(b), floor, float(1.0 / np.mean(1.0 / sigma))
+
+
 class _HeldOutMixin:
     """Prequential (predict-then-learn) error bookkeeping."""
 
@@ -113,21 +125,35 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
     gcv_every : int, default 25
         Online, the GCV penalty is re-chosen every this many samples (and on every ``fit``); the
         solves in between use the current ``alpha_`` (a GCV pass costs ~10 solves).
+    noise_weighting : bool, default True
+        Ridge solver: weight each sample by ``1 / σ(ε̂)``, the inverse of the mean absolute
+        residual at its prediction, modelled as a line ``σ(ε̂) = a + b·max(ε̂, 0)`` (floored at a
+        quarter of the median absolute residual) fitted on the buffer at every ``fit`` (a first,
+        unweighted solve gives the residuals; then the weighted solve).  Samples added by
+        ``partial_fit`` get the weight of their prediction under the current noise model.  Why:
+        ε* is far noisier on tall obstacles than on flat ground (mean absolute residual on
+        development flights ≈ 0.02 + 0.3·ε̂ px), so unweighted least squares is ruled by the
+        tall-obstacle frames and ranks the small differences between flat ground and low
+        obstacles (0.05 vs 0.10 px) poorly.  ``1/σ`` rather than the inverse variance ``1/σ²``:
+        the linear model is not exact (the height within a texture is invisible to it) and
+        ``1/σ²`` gave away too much on the tall-obstacle frames (chosen on development seeds 1, 2).
 
     Attributes
     ----------
     coef_ : (m,) float64     intercept_ : float     alpha_ : float (the penalty in use)
     n_features_in_ : int     n_samples_seen_ : int  heldout_rmse_, heldout_nrmse_ : float
+    noise_ : (a, b, floor, scale) of the noise model, or None (weights ``scale / max(a + b·ε̂⁺, floor)``)
     """
 
     def __init__(self, solver="ridge", alpha="gcv", buffer_size=2000, forgetting=0.999, error_window=200,
-                 gcv_every=25):
+                 gcv_every=25, noise_weighting=True):
         self.solver = solver
         self.alpha = alpha
         self.buffer_size = buffer_size
         self.forgetting = forgetting
         self.error_window = error_window
         self.gcv_every = gcv_every
+        self.noise_weighting = noise_weighting
 
     # ---------------------------------------------------------------- state
     def _validate(self):
@@ -150,7 +176,9 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         if self.solver == "ridge":
             self._bufX = np.zeros((int(self.buffer_size), m))
             self._bufy = np.zeros(int(self.buffer_size))
+            self._bufw = np.ones(int(self.buffer_size))
             self._n_buf = 0
+            self._Sw = 0.0
             self._head = 0
             self._Sxx = np.zeros((m, m))
             self._Sx = np.zeros(m)
@@ -161,6 +189,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             alpha = max(self.alpha_, 1e-12)
             self._w = np.zeros(m + 1)
             self._P = np.eye(m + 1) / alpha
+        self.noise_ = None
         self._reset_errors()
 
     def _fitted(self) -> bool:
@@ -168,10 +197,33 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
 
     # ---------------------------------------------------------------- learning
     def fit(self, X, y):
-        """Forget everything and learn from ``X`` (n, m), ``y`` (n,) (in order, as partial_fit)."""
+        """Forget everything and learn from ``X`` (n, m), ``y`` (n,) (in order, as partial_fit);
+        with ``noise_weighting``, fit the noise model on the residuals and solve again weighted."""
         X = _as_2d(X)
+        y = _as_y(y, X.shape[0])
         self._init(X.shape[1])
-        return self._learn(X, _as_y(y, X.shape[0]), record=False)
+        self._learn(X, y, record=False)
+        if self.noise_weighting and self.solver == "ridge" and self._n_buf >= 4:
+            order = (self._head - self._n_buf + np.arange(self._n_buf)) % self._bufX.shape[0]
+            Xb, yb = self._bufX[order].copy(), self._bufy[order].copy()
+            pred = self.predict(Xb)
+            noise = _fit_noise_model(pred, np.abs(yb - pred))
+            n_seen, alpha = self.n_samples_seen_, self.alpha_
+            self._init(X.shape[1])
+            self.noise_ = noise
+            w = self._noise_weight(pred)
+            for x, t, wi in zip(Xb, yb, w):
+                self._buffer_add(x, t, wi)
+            self._ridge_solve(select=True)
+            self.n_samples_seen_ = max(n_seen, self._n_buf)
+        return self
+
+    def _noise_weight(self, pred):
+        """Sample weight(s) at prediction(s) ``pred`` under the noise model (1 without one)."""
+        if self.noise_ is None:
+            return np.ones_like(np.asarray(pred, dtype=np.float64))
+        a, b, floor, scale = self.noise_
+        return scale / np.maximum(a + b * np.maximum(pred, 0.0), floor)
 
     def partial_fit(self, X, y):
         """Learn from more samples; each one is first predicted to score the held-out error."""
@@ -189,9 +241,13 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
                 self.n_samples_seen_ += 1
             return self
         for x, t in zip(X, y):
-            if record and self._fitted():
-                self._record(float(self.coef_ @ x + self.intercept_), t)
-            self._buffer_add(x, t)
+            w = 1.0
+            if self._fitted() and (record or self.noise_ is not None):
+                pred = float(self.coef_ @ x + self.intercept_)
+                if record:
+                    self._record(pred, t)
+                w = float(self._noise_weight(pred))
+            self._buffer_add(x, t, w)
             self.n_samples_seen_ += 1
             if record:
                 self._ridge_solve(select=self.n_samples_seen_ % max(int(self.gcv_every), 1) == 0
@@ -211,36 +267,40 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self.coef_ = self._w[:-1].copy()
         self.intercept_ = float(self._w[-1])
 
-    def _buffer_add(self, x, t):
+    def _buffer_add(self, x, t, w: float = 1.0):
         B = self._bufX.shape[0]
         if self._n_buf == B:  # evict the oldest
-            xo, to = self._bufX[self._head], self._bufy[self._head]
-            self._Sxx -= np.outer(xo, xo)
-            self._Sx -= xo
-            self._Sxy -= xo * to
-            self._Sy -= to
-            self._Syy -= to * to
+            xo, to, wo = self._bufX[self._head], self._bufy[self._head], self._bufw[self._head]
+            self._Sw -= wo
+            self._Sxx -= wo * np.outer(xo, xo)
+            self._Sx -= wo * xo
+            self._Sxy -= (wo * to) * xo
+            self._Sy -= wo * to
+            self._Syy -= wo * to * to
         else:
             self._n_buf += 1
         self._bufX[self._head] = x
         self._bufy[self._head] = t
+        self._bufw[self._head] = w
         self._head = (self._head + 1) % B
-        self._Sxx += np.outer(x, x)
-        self._Sx += x
-        self._Sxy += x * t
-        self._Sy += t
-        self._Syy += t * t
+        self._Sw += w
+        self._Sxx += w * np.outer(x, x)
+        self._Sx += w * x
+        self._Sxy += (w * t) * x
+        self._Sy += w * t
+        self._Syy += w * t * t
 
     def _ridge_solve(self, select: bool = True):
         n = self._n_buf
         if n == 0:
             return
-        xm = self._Sx / n
-        ym = self._Sy / n
-        A = self._Sxx - n * np.outer(xm, xm)      # centred Gram matrix (symmetric by construction)
-        b = self._Sxy - (n * ym) * xm
+        sw = self._Sw                              # = n unweighted
+        xm = self._Sx / sw
+        ym = self._Sy / sw
+        A = self._Sxx - sw * np.outer(xm, xm)     # (weighted) centred Gram matrix
+        b = self._Sxy - (sw * ym) * xm
         if self.alpha == "gcv" and n > 2 and select:
-            yy = self._Syy - n * ym * ym
+            yy = self._Syy - sw * ym * ym
             evals, V = np.linalg.eigh(A)
             evals = np.maximum(evals, 0.0)
             c = V.T @ b
@@ -280,9 +340,11 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         arrays = {"coef": self.coef_, "err_pred": self._err_pred, "err_true": self._err_true}
         if self.solver == "ridge":
             order = (self._head - self._n_buf + np.arange(self._n_buf)) % self._bufX.shape[0]
-            arrays.update(bufX=self._bufX[order], bufy=self._bufy[order])
+            arrays.update(bufX=self._bufX[order], bufy=self._bufy[order], bufw=self._bufw[order])
         else:
             arrays.update(w=self._w, P=self._P)
+        if self.noise_ is not None:
+            arrays["noise"] = np.asarray(self.noise_, dtype=np.float64)
         return save_npz(path, "LinearRoughnessRegressor", self.get_params(), arrays,
                         {"intercept": self.intercept_, "alpha": self.alpha_, "n_seen": self.n_samples_seen_,
                          **self._error_scalars()})
@@ -293,13 +355,15 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self = cls(**params)
         self._init(a["coef"].size)
         if self.solver == "ridge":
-            for x, t in zip(a["bufX"], a["bufy"]):
-                self._buffer_add(x, t)
+            w = a["bufw"] if "bufw" in a else np.ones(len(a["bufy"]))
+            for x, t, wi in zip(a["bufX"], a["bufy"], w):
+                self._buffer_add(x, t, float(wi))
         else:
             self._w, self._P = a["w"], a["P"]
         self.coef_ = a["coef"]
         self.intercept_ = float(sc["intercept"])
         self.alpha_ = float(sc["alpha"])
+        self.noise_ = tuple(float(v) for v in a["noise"]) if "noise" in a else None
         self.n_samples_seen_ = int(sc["n_seen"])
         self._restore_errors(a, sc)
         return self
