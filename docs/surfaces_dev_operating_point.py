@@ -1,0 +1,233 @@
+"""Development experiments behind docs/surfaces.md, "Operating point and the motion weight".
+
+Not part of the package or the test suite; reproduces the design measurements on the training
+images' cross-validation and on *development* seeds (1-5; seed 0 is the reported one: its test
+figures are printed by nothing here). Rendered pairs and described frames are cached in --cache.
+
+    python docs/surfaces_dev_operating_point.py oracle  --seeds 1 2          # superpixel-oracle rates
+    python docs/surfaces_dev_operating_point.py calib   --scenario corridor --seeds 1 2
+    python docs/surfaces_dev_operating_point.py bias    --seeds 1 2 3 4 5 --seg-scale 40
+    python docs/surfaces_dev_operating_point.py wm-bias --seeds 1 2
+
+``calib``: Platt calibration of π λ on the CV folds (with and without class balance), the MRF on
+the calibrated field, and the learnt motion ratio added at weight 1. ``bias``: the MRF's (β, c, b)
+chosen by several criteria (J; TPR - w FPR, w = 2, 3; "np": max TPR subject to CV FPR <= 0.05),
+with the motion ratio at weight 1 on top. ``wm-bias``: the world model with its own CV bias.
+"""
+import argparse
+import os
+import pickle
+import sys
+
+import cv2
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from mav_ssl.eval.surfaces import make_pairs, motion_for_pair
+from mav_ssl.surfaces.features import GaborBank
+from mav_ssl.surfaces.gaussians import GaussianSet
+from mav_ssl.surfaces.motion_model import MotionLikelihood, region_truth
+from mav_ssl.surfaces.mrf import MRFProblem, solve_graphcut
+from mav_ssl.surfaces.pipeline import SurfaceParams, describe, labelled_gaussians
+from mav_ssl.surfaces.selection import _folds, held_out_classifications, image_counts, summarise
+from mav_ssl.surfaces.superpixels import relabel_compact, segment
+from mav_ssl.surfaces.world_model import WorldModel
+
+BETAS = (0.0625, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
+CS = (0.0, 0.025, 0.05, 0.1, 0.2, 0.4)
+BIASES = (0.0, 0.125, 0.25, 0.5, 1.0)
+CACHE = "/tmp/surfaces_dev"
+
+
+def pairs(scn, seed):
+    fn = f"{CACHE}/pairs_{scn}_{seed}.pkl"
+    if os.path.exists(fn):
+        return pickle.load(open(fn, "rb"))
+    cam, plane, tr = make_pairs(scn, "train", 25, seed)
+    _, _, te = make_pairs(scn, "test", 25, seed)
+    pickle.dump((cam, plane, tr, te), open(fn, "wb"))
+    return cam, plane, tr, te
+
+
+def frames(scn, seed, k):
+    fn = f"{CACHE}/frames_{scn}_{seed}_k{k:g}.pkl"
+    if os.path.exists(fn):
+        return pickle.load(open(fn, "rb"))
+    cam, plane, tr, te = pairs(scn, seed)
+    p = SurfaceParams(seg_scale=float(k))
+    src = "odometry" if scn == "corridor" else "flowfit"
+    out = {}
+    for split, ps in (("train", tr), ("test", te)):
+        fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
+        cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src)[0] for q, f in zip(ps, fr)]
+        out[split] = (fr, cues, [q.ground0 for q in ps])
+    pickle.dump(out, open(fn, "wb"))
+    return out
+
+
+def score(cls, cap=20.0):
+    return np.minimum(cls.confidence, cap) * cls.label
+
+
+def problem(f, s, beta, c, bias=0.0, cal=None, motion=None, mm=None, km=0.0):
+    h = s.copy() if cal is None else 0.5 * (cal[0] * s + cal[1])
+    h = h - bias
+    if motion is not None and motion.valid and mm is not None and km:
+        h = h + 0.5 * km * mm.log_ratio(motion.agreement, motion.inconsistent)
+    w = beta * np.exp(-c * f.edge_strength)
+    h = h * (f.counts / max(f.counts.mean(), 1.0))
+    bc = f.graph.boundary_count
+    return MRFProblem(h, f.graph.edges, w * (bc / max(bc.mean(), 1.0)))
+
+
+def rates(frs, ss, masks, beta, c, bias=0.0, cal=None, mot=None, mms=None, km=0.0):
+    cnt = []
+    for i, (f, s, m) in enumerate(zip(frs, ss, masks)):
+        cc = cal[i] if isinstance(cal, list) else cal
+        y = solve_graphcut(problem(f, s, beta, c, bias, cc, None if mot is None else mot[i], None if mms is None else mms[i], km))
+        cnt.append(image_counts((y == 1)[f.superpixels.labels], m))
+    return summarise(cnt)
+
+
+def setup(scn, seed, k):
+    d = frames(scn, seed, k)
+    fr, cues, masks = d["train"]
+    fte, cte, mte = d["test"]
+    lab = [labelled_gaussians(f, m) for f, m in zip(fr, masks)]
+    held = held_out_classifications(fr, masks, (1.0,), labelled=lab)[(1.0, 64)]
+    ss = [score(cl) for cl in held]
+    folds = _folds(len(fr), 3)
+    mm_f = [None] * len(fr)
+    for j, hi in enumerate(folds):
+        rest = [i for f in folds[:j] + folds[j + 1:] for i in f]
+        mm = MotionLikelihood().fit_frames([fr[i] for i in rest], [masks[i] for i in rest], [cues[i] for i in rest])
+        for i in hi:
+            mm_f[i] = mm
+    mm_all = MotionLikelihood().fit_frames(fr, masks, cues)
+    wm = WorldModel(merge_radius=1.0, max_per_label=64).fit(GaussianSet.concat([g for g, _ in lab]), np.concatenate([l for _, l in lab]))
+    ste = [score(wm.classify(f.means)) for f in fte]
+    return dict(fr=fr, cues=cues, masks=masks, ss=ss, mm_f=mm_f, fte=fte, cte=cte, mte=mte, ste=ste, mm_all=mm_all, folds=folds)
+
+
+def fmt(s):
+    return f"{s['tpr']:.3f}/{s['fpr']:.3f}/{s['J']:.4f}"
+
+
+def crit(s, w):
+    if w == "np":
+        return s["tpr"] if s["fpr"] <= 0.05 else -s["fpr"]
+    return s["tpr"] - w * s["fpr"]
+
+
+def first_best(vals):
+    top = max(vals.values())
+    return [k for k in vals if vals[k] >= top - 1e-3][0]
+
+
+def platt(frs, ss, masks, idx, balanced):
+    from sklearn.linear_model import LogisticRegression
+
+    X, Y = [], []
+    for i in idx:
+        g, pure = region_truth(frs[i].superpixels.labels, masks[i], frs[i].superpixels.n)
+        X.append(ss[i][pure])
+        Y.append(g[pure])
+    lr = LogisticRegression(C=1e6, class_weight="balanced" if balanced else None).fit(np.concatenate(X)[:, None], np.concatenate(Y))
+    return float(lr.coef_[0, 0]), float(lr.intercept_[0])
+
+
+def cmd_calib(scn, seed, k):
+    e = setup(scn, seed, k)
+    for balanced in (False, True):
+        cal_f = [None] * 25
+        for j, hi in enumerate(e["folds"]):
+            rest = [i for f in e["folds"][:j] + e["folds"][j + 1:] for i in f]
+            ab = platt(e["fr"], e["ss"], e["masks"], rest, balanced)
+            for i in hi:
+                cal_f[i] = ab
+        cal_all = platt(e["fr"], e["ss"], e["masks"], range(25), balanced)
+        print(f"{scn} s{seed} k{k:g} Platt{' balanced' if balanced else ''}: slope {cal_all[0]:.3f}, intercept {cal_all[1]:.3f}")
+        for name, cv_cal, te_cal in (("raw", None, None), ("calibrated", cal_f, cal_all)):
+            sc = {(b, c): rates(e["fr"], e["ss"], e["masks"], b, c, cal=cv_cal)["J"] for b in BETAS for c in CS}
+            b, c = first_best(sc)
+            cvm = rates(e["fr"], e["ss"], e["masks"], b, c, cal=cv_cal, mot=e["cues"], mms=e["mm_f"], km=1.0)
+            te = rates(e["fte"], e["ste"], e["mte"], b, c, cal=te_cal)
+            tm = rates(e["fte"], e["ste"], e["mte"], b, c, cal=te_cal, mot=e["cte"], mms=[e["mm_all"]] * 25, km=1.0)
+            print(f"  {name:10s} beta={b:g} c={c:g}: CV J mrf {sc[(b, c)]:.4f}, +motion(k=1) {cvm['J']:.4f} | "
+                  f"dev test mrf {fmt(te)}, +motion {fmt(tm)}", flush=True)
+
+
+def cmd_bias(scn, seed, k, biases=BIASES):
+    e = setup(scn, seed, k)
+    sc = {(b, c, bi): rates(e["fr"], e["ss"], e["masks"], b, c, bi) for b in BETAS for c in CS for bi in biases}
+    for w in (1.0, 2.0, 3.0, "np"):
+        b, c, bi = first_best({kk: crit(v, w) for kk, v in sc.items()})
+        cvm = rates(e["fr"], e["ss"], e["masks"], b, c, bi, mot=e["cues"], mms=e["mm_f"], km=1.0)
+        te = rates(e["fte"], e["ste"], e["mte"], b, c, bi)
+        tm = rates(e["fte"], e["ste"], e["mte"], b, c, bi, mot=e["cte"], mms=[e["mm_all"]] * 25, km=1.0)
+        print(f"{scn} s{seed} k{k:g} criterion {w}: beta={b:g} c={c:g} b={bi:g} CV mrf {fmt(sc[(b, c, bi)])} +motion {fmt(cvm)} | "
+              f"dev test mrf {fmt(te)} +motion {fmt(tm)}", flush=True)
+
+
+def cmd_wm_bias(scn, seed, k):
+    e = setup(scn, seed, k)
+
+    def r(frs, ss, masks, b):
+        return summarise([image_counts(((s - b) > 0)[f.superpixels.labels], m) for f, s, m in zip(frs, ss, masks)])
+
+    sc = {b: r(e["fr"], e["ss"], e["masks"], b)["J"] for b in BIASES}
+    b = first_best(sc)
+    print(f"{scn} s{seed} k{k:g} world model: CV J by b {sc}, chosen b={b:g}; dev test b=0 {fmt(r(e['fte'], e['ste'], e['mte'], 0.0))}, "
+          f"b={b:g} {fmt(r(e['fte'], e['ste'], e['mte'], b))}", flush=True)
+
+
+def cmd_oracle(scn, seed):
+    def grid(lab, cell):
+        H, W = lab.shape
+        yy, xx = np.mgrid[0:H, 0:W]
+        return relabel_compact(lab.astype(np.int64) * 10000 + (yy // cell) * ((W + cell - 1) // cell) + xx // cell)[0]
+
+    variants = {"k70": lambda im: segment(im, 70, 0.5, 40, 3).labels, "k40": lambda im: segment(im, 40, 0.5, 40, 3).labels,
+                "k70 + 64 px cells": lambda im: grid(segment(im, 70, 0.5, 40, 3).labels, 64),
+                "k70 + 48 px cells": lambda im: grid(segment(im, 70, 0.5, 40, 3).labels, 48)}
+    _, _, tr, te = pairs(scn, seed)
+    for name, fn in variants.items():
+        row = []
+        for split, ps in (("train", tr),) + ((("test", te),) if seed != 0 else ()):
+            cnt = []
+            for q in ps:
+                lab = relabel_compact(fn(q.image0))[0]
+                n = lab.max() + 1
+                frac = np.bincount(lab.ravel(), weights=q.ground0.ravel(), minlength=n) / np.maximum(np.bincount(lab.ravel(), minlength=n), 1)
+                cnt.append(image_counts((frac >= 0.5)[lab], q.ground0))
+            s = summarise(cnt)
+            row.append(f"{split} TPR {s['tpr']:.3f} FPR {s['fpr']:.3f}")
+        print(f"{scn} s{seed} {name:18s} oracle: " + "; ".join(row), flush=True)
+
+
+def main():
+    global CACHE
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=("oracle", "calib", "bias", "wm-bias"))
+    ap.add_argument("--scenario", default="landing_field_surfaces")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--seg-scale", type=float, default=70.0)
+    ap.add_argument("--cache", default=CACHE)
+    a = ap.parse_args()
+    CACHE = a.cache
+    os.makedirs(CACHE, exist_ok=True)
+    cv2.setNumThreads(1)
+    with threadpool_limits(1):
+        for seed in a.seeds:
+            if a.what == "oracle":
+                cmd_oracle(a.scenario, seed)
+            elif a.what == "calib":
+                cmd_calib(a.scenario, seed, a.seg_scale)
+            elif a.what == "bias":
+                cmd_bias(a.scenario, seed, a.seg_scale)
+            else:
+                cmd_wm_bias(a.scenario, seed, a.seg_scale)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
