@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mav_ssl.surfaces.gaussians import GaussianSet
-from mav_ssl.surfaces.selection import TIE_J, _best, held_out_classifications, image_counts, summarise
+from mav_ssl.surfaces.selection import TIE_J, best_within_tie, held_out_classifications, image_counts, summarise
 from mav_ssl.surfaces.world_model import GROUND, OBSTACLE
 
 
@@ -29,9 +29,9 @@ def test_summarise_is_the_per_image_mean_of_the_rates():
 
 
 def test_ties_go_to_the_first_candidate_unless_a_gain_exceeds_the_tolerance():
-    assert _best({"a": 0.5, "b": 0.5 + 0.5 * TIE_J, "c": 0.2}) == "a"
-    assert _best({"a": 0.5, "b": 0.5 + 2 * TIE_J}) == "b"
-    assert _best({(1.0, 64): 0.7, (2.0, 64): 0.7 + 0.1 * TIE_J}, tiebreak=lambda k: k[0]) == (2.0, 64)
+    assert best_within_tie({"a": 0.5, "b": 0.5 + 0.5 * TIE_J, "c": 0.2}) == "a"
+    assert best_within_tie({"a": 0.5, "b": 0.5 + 2 * TIE_J}) == "b"
+    assert best_within_tie({(1.0, 64): 0.7, (2.0, 64): 0.7 + 0.1 * TIE_J}, tiebreak=lambda k: k[0]) == (2.0, 64)
 
 
 def test_held_out_classification_never_uses_the_image_itself():

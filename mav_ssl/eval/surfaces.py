@@ -264,7 +264,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     from ..surfaces.gaussians import GaussianSet
     from ..surfaces.mrf import energy, gibbs_anneal
     from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model, labelled_gaussians
-    from ..surfaces.selection import SCHEDULES, _best, image_counts, select_annealing, select_parameters, summarise
+    from ..surfaces.selection import SCHEDULES, best_within_tie, image_counts, select_annealing, select_parameters, summarise
     from ..surfaces.world_model import WorldModel
 
     grid = dict(FULL_GRID if grid is None else grid)
@@ -298,7 +298,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         t["selection"] += time.perf_counter() - t1
         cands[float(k_seg)] = (sel_k, fr_k, cues_k, lab_k)
     seg_cv = {k: c[0].cv_J["mrf"] for k, c in cands.items()}
-    k_best = _best(seg_cv)
+    k_best = best_within_tie(seg_cv)
     sel, fr_train, cues_train, labelled = cands[k_best]
     t1 = time.perf_counter()
     clf0 = SurfaceClassifier(WorldModel(), sel.mrf_params)

@@ -40,7 +40,7 @@ from .mrf import energy, gibbs_anneal, solve_graphcut
 from .pipeline import RegionFrame, SurfaceParams, labelled_gaussians, mrf_problem
 from .world_model import GROUND, OBSTACLE, WorldModel
 
-__all__ = ["TIE_J", "Selection", "image_counts", "summarise", "held_out_classifications", "select_parameters",
+__all__ = ["TIE_J", "best_within_tie", "Selection", "image_counts", "summarise", "held_out_classifications", "select_parameters",
            "select_annealing", "BETAS", "EDGE_CS", "BIASES", "KAPPAS_OBSTACLE", "KAPPAS_GROUND", "KAPPAS_MOTION", "SCHEDULES"]
 
 #: J differences below this are ties (see the module notes)
@@ -113,7 +113,7 @@ def summarise(counts) -> dict:
             "J_pooled": tpr_p - fpr_p, "n_images": int(len(c))}
 
 
-def _best(scores: dict, tiebreak=None):
+def best_within_tie(scores: dict, tiebreak=None):
     """The key of the best score: the first in order (or by ``tiebreak``, larger first) among those
     within TIE_J of the maximum."""
     top = max(scores.values())
@@ -216,7 +216,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
 
     # 1. world model alone: (R, cap); ties → larger R, then fewer Gaussians
     s_wm = {key: _J([_wm_mask(f, c) for f, c in zip(frames, cls)], masks) for key, cls in held.items()}
-    R_wm, cap_wm = _best(s_wm, tiebreak=lambda k: (k[0], -k[1]))
+    R_wm, cap_wm = best_within_tie(s_wm, tiebreak=lambda k: (k[0], -k[1]))
 
     # 2. the MRF on top of that world model: (weighting, β, c, b)
     cls_best = held[(R_wm, cap_wm)]
@@ -227,7 +227,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
                 for bias in biases:
                     p = replace(p0, beta=float(b), edge_c=float(c), weighting=wt, obstacle_bias=float(bias))
                     s_mrf[(wt, float(b), float(c), float(bias))] = _J([_mrf_mask(f, k, p) for f, k in zip(frames, cls_best)], masks)
-    wt_m, b_m, c_m, bias_m = _best(s_mrf)
+    wt_m, b_m, c_m, bias_m = best_within_tie(s_mrf)
     p_m = replace(p0, beta=b_m, edge_c=c_m, weighting=wt_m, obstacle_bias=bias_m)
     p_mrf = p_m
 
@@ -266,7 +266,7 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
                 p = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=float(km), beta=b)
                 s_mot[("llr", float(km), b)] = _J([_mrf_mask(f, k, p, m, mm) for f, k, m, mm in
                                                    zip(frames, cls_best, motions, fold_models)], masks)
-        best = _best(s_mot)
+        best = best_within_tie(s_mot)
         if best[0] == "llr":
             p_m = replace(p_m, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=best[1], beta=best[2])
         else:
