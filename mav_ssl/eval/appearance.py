@@ -229,13 +229,14 @@ def add_arguments(parser) -> None:
                         help="grey levels of patch brightness worth one texton feature unit; 'none' "
                              "normalises brightness away as the paper (default 3)")
     parser.add_argument("--nb-var-smoothing", type=float, default=None,
-                        help="Naive Bayes: fraction of the largest histogram-bin variance added to every "
-                             "variance (default: AppearanceSSL's, 0.1)")
+                        help="Naive Bayes: fraction of the largest feature variance added to every "
+                             "variance (default: AppearanceSSL's, 1e-9)")
     parser.add_argument("--nb-plain", action="store_true",
-                        help="Naive Bayes on the plain group masses, not decorrelated (AppearanceSSL nb_decorrelate=False)")
+                        help="a plain Naive Bayes, for comparison: the bins as they are, one variance per class "
+                             "(AppearanceSSL nb_decorrelate=False, classifier tied_variance=False)")
     parser.add_argument("--histogram-stride", type=int, default=4,
                         help="texton histograms from every patch on a grid of this step (px of the "
-                             "pyramid level); 0 = from --n-patches random patches, as the paper (default 3)")
+                             "pyramid level); 0 = from --n-patches random patches, as the paper (default 4)")
 
 
 def _positive_or_none(text: str):
@@ -299,7 +300,11 @@ def run(args) -> dict:
     nb = None
     if getattr(args, "nb_var_smoothing", None) is not None:
         from ..appearance.uncertainty import TextonNaiveBayes
-        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=float(args.nb_var_smoothing))
+        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=float(args.nb_var_smoothing),
+                              tied_variance=not getattr(args, "nb_plain", False))
+    if nb is None and getattr(args, "nb_plain", False):
+        from ..appearance.uncertainty import TextonNaiveBayes
+        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-9)
     S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None,
                       nb_decorrelate=not getattr(args, "nb_plain", False))
     n_learn = n_trained = 0
