@@ -235,22 +235,18 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
     s_mot = {}
     motion_model = None
     cv = {"world_model": s_wm[(R_wm, cap_wm)], "mrf": s_mrf[(wt_m, b_m, c_m, bias_m)]}
-    if motions is not None and motion_weight == "bayes":
+    if motions is not None:
         motions = list(motions)
         if len(motions) != len(frames):
             raise ValueError(f"got {len(motions)} motion cues for {len(frames)} frames")
+    if motions is not None and motion_weight == "bayes":
         fold_models = _fold_motion_models(frames, masks, motions, n_folds, fold_of)
         p_m = replace(p_mrf, kappa_ground=0.0, kappa_obstacle=0.0, kappa_motion=1.0)
         if any(m is not None for m in fold_models):
             s_mot[("llr", 1.0, b_m)] = _J([_mrf_mask(f, k, p_m, m, mm) for f, k, m, mm in
                                            zip(frames, cls_best, motions, fold_models)], masks)
             cv["mrf_motion"] = s_mot[("llr", 1.0, b_m)]
-        if any(m is not None and m.valid for m in motions):
-            motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
     elif motions is not None:
-        motions = list(motions)
-        if len(motions) != len(frames):
-            raise ValueError(f"got {len(motions)} motion cues for {len(frames)} frames")
         # β again with the motion term: the smoothing that suits a field depends on how strong and
         # how reliable the field is (the MRF's own β is the first candidate, so ties keep it)
         mbetas = [b_m] + [float(b) for b in (betas if joint_beta else ()) if float(b) != b_m]
@@ -272,8 +268,9 @@ def select_parameters(frames, masks, motions=None, *, radii=(1.0, 2.0), caps=(64
         else:
             p_m = replace(p_m, kappa_ground=best[0], kappa_obstacle=best[1], kappa_motion=0.0, beta=best[2])
         cv["mrf_motion"] = s_mot[best]
-        if any(m is not None and m.valid for m in motions):
-            motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
+    if motions is not None and any(m is not None and m.valid for m in motions):
+        # the classifier's own: fitted on all the training images' valid cues
+        motion_model = MotionLikelihood().fit_frames(frames, masks, motions)
     scores = {
         "world_model": {f"R={R:g},max_per_label={cap}": v for (R, cap), v in s_wm.items()},
         "mrf": {f"weighting={wt},beta={b:g},c={c:g},bias={bi:g}": v for (wt, b, c, bi), v in s_mrf.items()},
