@@ -421,11 +421,12 @@ class AppearanceSSL:
             src = y if self.nb_labels == "flow" else pred
             cls = (src > self.threshold_).astype(int)
             self._set_nb_projection(H, cls)
-            self.classifier.fit(self.nb_features(H), cls)
+            F = self.nb_features(H)
+            self.classifier.fit(F, cls)
             if self._nb_ready():
                 # how typical the training histograms are of the model: the reference for a new
                 # frame's familiarity (frame_familiarity)
-                self.evidence_ref_ = np.sort(self.classifier.log_evidence(self.nb_features(H)))
+                self.evidence_ref_ = np.sort(self.classifier.log_evidence(F))
         self._since_refit = 0
 
     def _set_nb_projection(self, H: np.ndarray, cls: np.ndarray):

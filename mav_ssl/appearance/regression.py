@@ -208,7 +208,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             Xb, yb = self._bufX[order].copy(), self._bufy[order].copy()
             pred = self.predict(Xb)
             noise = _fit_noise_model(pred, np.abs(yb - pred))
-            n_seen, alpha = self.n_samples_seen_, self.alpha_
+            n_seen = self.n_samples_seen_
             self._init(X.shape[1])
             self.noise_ = noise
             w = self._noise_weight(pred)

@@ -297,16 +297,15 @@ def run(args) -> dict:
                          novelty_quantile=NOVELTY_QUANTILE,
                          rng=np.random.default_rng(args.seed + 4))
     stride = int(getattr(args, "histogram_stride", 4))
-    nb = None
-    if getattr(args, "nb_var_smoothing", None) is not None:
+    plain = bool(getattr(args, "nb_plain", False))
+    var_smoothing = getattr(args, "nb_var_smoothing", None)
+    nb = None                                  # AppearanceSSL's default classifier
+    if plain or var_smoothing is not None:
         from ..appearance.uncertainty import TextonNaiveBayes
-        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=float(args.nb_var_smoothing),
-                              tied_variance=not getattr(args, "nb_plain", False))
-    if nb is None and getattr(args, "nb_plain", False):
-        from ..appearance.uncertainty import TextonNaiveBayes
-        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-9)
+        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-9 if var_smoothing is None else float(var_smoothing),
+                              tied_variance=not plain)
     S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None,
-                      nb_decorrelate=not getattr(args, "nb_plain", False))
+                      nb_decorrelate=not plain)
     n_learn = n_trained = 0
     frozen_at = None
     appearance_ms = []
