@@ -1,4 +1,4 @@
-"""Steered Gabor bank: a downward camera's features do not change when it yaws (renderer truth)."""
+"""Surface features: the steered Gabor bank (a downward camera's features do not change when it yaws, renderer truth) and the optional texture contrast (closed form, illumination invariance)."""
 from pathlib import Path
 
 import numpy as np
@@ -61,3 +61,50 @@ def test_steered_features_do_not_change_with_yaw(tmp_path):
     spread = np.ptp(tex_s[0])  # how much the features differ between filters of one image
     assert err_steered < 0.05 * spread, (err_steered, spread)
     assert err_fixed > 4 * err_steered  # the oriented texture does change under a fixed bank
+
+
+def _grating(mean_grey, amplitude, wavelength_px, shape=(96, 128)):
+    x = np.arange(shape[1], dtype=np.float64)
+    row = mean_grey + amplitude * np.cos(2 * np.pi * x / wavelength_px)
+    g = np.round(np.broadcast_to(row, shape)).astype(np.uint8)
+    return np.dstack([g, g, g])
+
+
+def test_texture_contrast_is_energy_over_local_luminance():
+    # a vertical grating of known mean L and wavelength λg: the envelope of a filter with λ >= λg
+    # passes at most exp(-2π²(0.56)²) ≈ 0.2 % of the carrier, so its local mean is L, and each
+    # contrast feature is the raw one scaled by (128 + f)/(L + f)
+    from mav_ssl.surfaces.features import CONTRAST_FLOOR_GREY as f
+
+    bank = GaborBank()
+    no = len(bank.orientations_deg)
+    for L, A, lam_g in ((100.0, 40.0, 5.0), (40.0, 25.0, 5.0), (120.0, 30.0, 2.5)):
+        img = _grating(L, A, lam_g)
+        cols = [3 + j * no + i for j, lam in enumerate(bank.wavelengths_px) if lam >= lam_g for i in range(no)]
+        raw = np.expm1(pixel_features(img, bank, contrast=False)[30:66, 40:88][..., cols].astype(np.float64))
+        con = np.expm1(pixel_features(img, bank, contrast=True)[30:66, 40:88][..., cols].astype(np.float64))
+        np.testing.assert_allclose(con, raw * (128.0 + f) / (L + f), rtol=5e-3, atol=1e-3)
+        # colour is unchanged
+        np.testing.assert_array_equal(pixel_features(img, bank, contrast=True)[..., :3], pixel_features(img, bank, contrast=False)[..., :3])
+
+
+def test_texture_contrast_is_unchanged_by_shadow():
+    # the grass photograph at 55 % brightness (the scenarios' shadows): a change of illumination
+    # scales the energy m and the local luminance L alike, so only the floor f moves a contrast
+    # feature log1p(x): x becomes a·x with a = 0.55 (L + f) / (0.55 L + f), and
+    # |log1p(a x) - log1p(x)| <= |log a|. The raw energies move by up to |log 0.55| = 0.6.
+    import cv2
+
+    from mav_ssl.surfaces.features import CONTRAST_FLOOR_GREY as f
+
+    img = cv2.resize(cv2.imread(str(TEX / "grass.png")), (320, 240), interpolation=cv2.INTER_AREA)
+    dark = np.round(img * 0.55).astype(np.uint8)
+    bank = GaborBank()
+    no = len(bank.orientations_deg)
+    loc = bank.envelope_means(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32))
+    log_a = np.stack([np.abs(np.log(0.55 * (L + f) / (0.55 * L + f))) for L in loc for _ in range(no)], -1)
+    d_con = np.abs(pixel_features(img, bank, contrast=True)[..., 3:] - pixel_features(dark, bank, contrast=True)[..., 3:])
+    d_raw = np.abs(pixel_features(img, bank)[..., 3:] - pixel_features(dark, bank)[..., 3:])
+    bound = log_a.mean()
+    assert d_con.mean() < bound, (d_con.mean(), bound)
+    assert d_raw.mean() > 2 * bound, (d_raw.mean(), bound)

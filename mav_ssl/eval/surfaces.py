@@ -252,7 +252,7 @@ FULL_GRID = dict(seg_scales=(70.0, 40.0), biases=(0.0, 0.125, 0.25, 0.5, 1.0), r
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,
-             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None) -> dict:
+             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None, texture_contrast: bool = False) -> dict:
     """Run every method on one scenario; returns the JSON-able result dict.
 
     Parameters are chosen on the training images only (:func:`mav_ssl.surfaces.selection.select_parameters`,
@@ -268,7 +268,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     from ..surfaces.world_model import WorldModel
 
     grid = dict(FULL_GRID if grid is None else grid)
-    defaults = SurfaceParams()
+    defaults = SurfaceParams(texture_contrast=texture_contrast)
     t = {}
     t0 = time.perf_counter()
     camera, plane, train = make_pairs(scenario_name, "train", n_train, seed)
@@ -458,6 +458,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-train", type=int, default=25, help="training images per scenario (paper: 25)")
     parser.add_argument("--n-test", type=int, default=25, help="test images per scenario (paper: 25)")
     parser.add_argument("--quick", action="store_true", help="6 training + 6 test images and small grids, for tests")
+    parser.add_argument("--texture-contrast", action="store_true",
+                        help="Gabor features as texture contrast (energy over the local luminance) instead of the raw energy, for comparison")
 
 
 def _seed_summary(runs: dict) -> dict:
@@ -497,6 +499,7 @@ def run(args) -> dict:
     # small matrices only spins
     cv2.setNumThreads(1)
     result = {"suite": "surfaces", "seed": seeds[0], "n_train": n_train, "n_test": n_test, "quick": bool(quick),
+              "texture_contrast": bool(getattr(args, "texture_contrast", False)),
               "grid": {k: list(v) for k, v in grid.items()}, "scenarios": {}}
     runs = {}
     with threadpool_limits(1):
@@ -505,7 +508,8 @@ def run(args) -> dict:
             for name in names:
                 _log(f"eval surfaces: {name}, seed {seed} ({n_train} train + {n_test} test pairs)")
                 r = evaluate(name, n_train, n_test, seed, grid=grid, n_folds=2 if quick else 3, n_anneal=2 if quick else 8,
-                             schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None)
+                             schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None,
+                             texture_contrast=bool(getattr(args, "texture_contrast", False)))
                 res[name] = r
                 for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
                     te = r["methods"][meth]["test"]
@@ -534,7 +538,8 @@ def run(args) -> dict:
         params = SurfaceParams(seg_scale=sel["segmentation"]["seg_scale"], weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"],
                                edge_c=sel["mrf"]["edge_c"], obstacle_bias=sel["mrf"]["obstacle_bias"],
                                kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
-                               kappa_motion=sel["mrf_motion"]["kappa_motion"])
+                               kappa_motion=sel["mrf_motion"]["kappa_motion"],
+                               texture_contrast=bool(getattr(args, "texture_contrast", False)))
         frs = [SurfaceClassifier(WorldModel(), params).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})

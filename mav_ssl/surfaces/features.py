@@ -9,7 +9,15 @@ same as a DFT implementation and without its wrap-around at the borders.
 
 Feature units: colour channels are divided by 255; Gabor magnitudes m (grey levels) become
 ``log1p(m / 8)`` because texture energies are heavy-tailed and a Gaussian fits their log better.
-Both end up with within-region spreads of ~0.02–0.3, so one isotropic regulariser suits all.
+
+Texture contrast (optional, ``contrast=True``; off by default). Each magnitude is divided by the
+local mean luminance L under that filter's own envelope and rescaled to mid-grey,
+m · (128 + f) / (L + f), f = 8 grey levels (``CONTRAST_FLOOR_GREY``, so that near-black regions
+do not turn sensor noise into texture). A change of illumination (a shadow, the camera's exposure)
+then scales energy and luminance alike and leaves the texture features as they were. On the
+landing field it helped the appearance MRF on four of five seeds but not the world model alone nor
+the motion-aware MRF, the product's classifier (docs/surfaces.md, "Texture contrast"), so the raw
+energy stays the default.
 
 Steering (downward camera). A downward camera that yaws rotates the image of the ground about the
 principal point, so a bank with fixed image orientations sees one surface as different textures at
@@ -29,6 +37,9 @@ import numpy as np
 __all__ = ["GaborBank", "north_in_image_deg", "pixel_features", "region_means", "region_gaussians", "N_COLOUR"]
 
 N_COLOUR = 3
+#: grey levels added to the local luminance before the Gabor energy is divided by it, so that
+#: near-black regions do not turn sensor noise into strong texture
+CONTRAST_FLOOR_GREY = 8.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,14 +170,37 @@ class GaborBank:
         """
         return cv2.merge(self.magnitude_planes(gray))
 
-    def magnitude_planes(self, gray: np.ndarray) -> list:
-        """The magnitudes of :meth:`magnitudes` as a list of n_filters (H, W) float32 planes."""
+    @staticmethod
+    def _check_gray(gray: np.ndarray) -> np.ndarray:
         g = np.asarray(gray, dtype=np.float32)
         if g.ndim != 2:
             raise ValueError(f"gray must be HxW, got shape {g.shape}")
+        if min(g.shape) < 16:
+            raise ValueError(f"image must be at least 16x16 for the Gabor bank, got {g.shape[1]}x{g.shape[0]}")
+        return g
+
+    def envelope_means(self, gray: np.ndarray) -> list:
+        """Local mean of ``gray`` under each wavelength's envelope: a list of len(wavelengths_px)
+        (H, W) float32 planes, computed at the resolution that wavelength's filters use."""
+        g = self._check_gray(gray)
         H, W = g.shape
-        if min(H, W) < 16:
-            raise ValueError(f"image must be at least 16x16 for the Gabor bank, got {W}x{H}")
+        half = cv2.pyrDown(g) if any(h for h, _ in self._plan) else None
+        no = len(self.orientations_deg)
+        out = []
+        for j in range(len(self.wavelengths_px)):
+            use_half, kern = self._plan[j * no]
+            env = kern[4]
+            if use_half:
+                m = cv2.sepFilter2D(half, -1, env, env, borderType=cv2.BORDER_REFLECT101)
+                out.append(cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR))
+            else:
+                out.append(cv2.sepFilter2D(g, -1, env, env, borderType=cv2.BORDER_REFLECT101))
+        return out
+
+    def magnitude_planes(self, gray: np.ndarray) -> list:
+        """The magnitudes of :meth:`magnitudes` as a list of n_filters (H, W) float32 planes."""
+        g = self._check_gray(gray)
+        H, W = g.shape
         half = cv2.pyrDown(g) if any(h for h, _ in self._plan) else None
         planes = []
         cache: dict = {}
@@ -198,13 +232,17 @@ def north_in_image_deg(R_ned_cam: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(n_cam[1], n_cam[0])))
 
 
-def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.ndarray:
-    """(H, W, 3 + n_filters) float32 features: B, G, R / 255 then log1p(Gabor magnitude / 8).
+def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contrast: bool = False) -> np.ndarray:
+    """(H, W, 3 + n_filters) float32 features: B, G, R / 255 then log1p(Gabor energy / 8).
 
     Parameters
     ----------
     image_bgr : (H, W, 3) uint8 BGR image.
     bank : the Gabor bank (default: the paper's 5 × 4).
+    contrast : False (default): the raw magnitude m. True: the texture contrast, the magnitude
+        relative to the local mean luminance under the filter's own envelope, rescaled to
+        mid-grey: m · (128 + f) / (L + f), with L that mean and f = ``CONTRAST_FLOOR_GREY`` (see
+        the module notes).
     """
     img = np.asarray(image_bgr)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
@@ -212,9 +250,18 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None) -> np.n
     bank = bank or GaborBank()
     # the ÷8 is applied to the image: the magnitudes are linear in it (one plane scaled, not 20)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) * np.float32(0.125)
+    planes = bank.magnitude_planes(gray)
+    if contrast:
+        # on the ÷8 image: (m/8)·(128 + f)/(L + f) = m8·(128 + f)/(8·L8 + f)
+        f = CONTRAST_FLOOR_GREY
+        no = len(bank.orientations_deg)
+        for j, loc in enumerate(bank.envelope_means(gray)):
+            scale = cv2.divide(128.0 + f, cv2.add(cv2.multiply(loc, 8.0), f))
+            for i in range(j * no, (j + 1) * no):
+                planes[i] = cv2.multiply(planes[i], scale)
     # per plane and one interleaving merge at the end: cv2.log is vectorised (numpy's float32
     # log1p costs ~16 ms here) and strided writes into a (H, W, d) array cost more than the math
-    tex = [cv2.log(cv2.add(m, 1.0)) for m in bank.magnitude_planes(gray)]
+    tex = [cv2.log(cv2.add(m, 1.0)) for m in planes]
     col = cv2.split(cv2.multiply(img.astype(np.float32), 1.0 / 255.0))
     return cv2.merge(list(col) + tex)
 

@@ -46,6 +46,10 @@ class SurfaceParams:
     """Parameters of the classifier (units in brackets).
 
     seg_scale, seg_sigma, seg_min_size_px, seg_downsample : EGBIS (see ``superpixels.segment``).
+    texture_contrast : the Gabor features measure texture contrast (energy relative to the local
+        luminance, ``features.pixel_features``) rather than raw energy, so that a surface in shadow
+        has the texture it has in sun. Off by default: measured, it did not help the motion-aware
+        classifier (docs/surfaces.md, "Texture contrast").
     beta : weight of the smoothness term (energy units per edge).
     obstacle_bias : b, subtracted from every region's field (energy units, before the area
         scaling, so per mean-sized region): the threshold at which the appearance evidence
@@ -76,6 +80,7 @@ class SurfaceParams:
     seg_sigma: float = 0.5
     seg_min_size_px: int = 40
     seg_downsample: int = 3
+    texture_contrast: bool = False
     beta: float = 0.5
     obstacle_bias: float = 0.0
     edge_c: float = 0.1
@@ -198,7 +203,7 @@ def describe(image_bgr: np.ndarray, params: SurfaceParams | None = None, bank: G
         raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
     sp = segment(img, scale=p.seg_scale, sigma=p.seg_sigma, min_size_px=p.seg_min_size_px, downsample=p.seg_downsample)
     graph = region_graph(sp.labels)
-    feats = pixel_features(img, bank)
+    feats = pixel_features(img, bank, contrast=p.texture_contrast)
     counts, means = region_means(feats, sp.labels, sp.n)
     u = graph.boundary_mean(sobel_magnitude(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)))
     return RegionFrame(sp, graph, feats, counts, means, u)
