@@ -19,6 +19,7 @@ from mav_ssl.sim import (
     load_scenario,
     raycast,
 )
+from mav_ssl.sim.render import ID_GROUND
 from mav_ssl.sim.textures import build_mip, load_texture_image
 
 TEX = Path(__file__).resolve().parents[1] / "mav_ssl" / "sim" / "data" / "textures"
@@ -462,6 +463,29 @@ def test_culling_and_ordering_change_nothing(cam):
         np.testing.assert_array_equal(a.obstacle_id, b.obstacle_id)
         np.testing.assert_array_equal(a.depth_m, b.depth_m)
         np.testing.assert_array_equal(a.image, b.image)
+
+
+class _NoGroundShortcuts(Renderer):
+    _ground_shortcuts = False
+
+
+@pytest.mark.parametrize("scenario, n_poses", [("corridor", 6), ("landing_field_surfaces", 4)])
+def test_ground_gathers_and_patch_culling_change_nothing(scenario, n_poses):
+    """Texturing only the visible ground of a covered oblique view, and skipping patches outside the
+    view, are optimisations: the frame must equal the one textured whole, patch by patch, exactly."""
+    from mav_ssl.eval.surfaces import make_pairs
+
+    cam, _, pairs = make_pairs(scenario, "test", n_poses, 3)
+    sc = load_scenario(scenario)
+    fast, slow = Renderer(sc, cam), _NoGroundShortcuts(sc, cam)
+    covered = 0
+    for p in pairs:
+        a, b = fast.render(p.R_ned_cam0, p.c_ned0, noise=False), slow.render(p.R_ned_cam0, p.c_ned0, noise=False)
+        covered += (a.obstacle_id == ID_GROUND).mean() < 0.8
+        np.testing.assert_array_equal(a.image, b.image)
+        np.testing.assert_array_equal(a.obstacle_id, b.obstacle_id)
+    if scenario == "corridor":
+        assert covered >= n_poses // 2  # the gathered path did run
 
 
 def test_render_flight_follows_the_flight():

@@ -31,6 +31,9 @@ __all__ = ["RenderResult", "Renderer", "raycast", "ID_GROUND", "ID_NOTHING"]
 ID_GROUND = -1
 #: ``obstacle_id`` of pixels whose ray hit nothing (sky, beyond the horizon).
 ID_NOTHING = -2
+#: an oblique view is ground-textured only where the ground is visible when less than this
+#: fraction of it is (below it the gathers cost less than texturing the hidden pixels)
+_GATHER_GROUND_BELOW = 0.8
 
 #: Ray parameters below this are "at the origin" (self-hits of a rangefinder on its own surface).
 _T_MIN = 1e-4
@@ -243,6 +246,10 @@ class Renderer:
     Textures are loaded (and their pyramids built) once, here, and kept per file path.
     """
 
+    #: texture an oblique, mostly covered view's ground only where it is visible, and test ground
+    #: patches only where they overlap the view (optimisations: the frame is the same without)
+    _ground_shortcuts = True
+
     def __init__(self, scenario: Scenario, camera: CameraModel, rng=None, lod_bias: float = 0.0):
         if not np.isfinite(lod_bias) or not -2.0 <= lod_bias <= 2.0:
             raise ValueError(f"lod_bias must be in [-2, 2], got {lod_bias}")
@@ -350,7 +357,7 @@ class Renderer:
 
         # The image is built as three float32 planes (B, G, R): numpy broadcasting into an
         # interleaved last axis of 3 is an order of magnitude slower than plane-wise work.
-        planes = self._shade_ground(depth, t0, nd_ground, pN, pE, c)
+        planes = self._shade_ground(depth, t0, nd_ground, pN, pE, c, surf if any_obstacle else None)
         if any_obstacle:
             self._shade_solids(planes, surf, depth, pN, pE, pD, dN, dE, dD, c)
         if not all_hit:
@@ -468,11 +475,14 @@ class Renderer:
             np.float32(li.ambient) + np.float32(1.0 - li.ambient) * np.maximum(normal_dot_sun, np.float32(0.0))
         )
 
-    def _shade_ground(self, depth, t0, nd_ground, pN, pE, c) -> list[np.ndarray]:
-        """B, G, R float32 planes of the ground (and its patches) at every pixel.
+    def _shade_ground(self, depth, t0, nd_ground, pN, pE, c, surf=None) -> list[np.ndarray]:
+        """B, G, R float32 planes of the ground (and its patches) wherever it can be seen.
 
-        The whole frame is textured (no gathers: the ground usually fills most of it); obstacle and
-        background pixels are overwritten afterwards.
+        A view that is mostly ground is textured whole (no gathers); obstacle and background pixels
+        are overwritten afterwards. An oblique view with much of it covered (walls, furniture) is
+        textured only where ``surf`` says the ground is visible: its samples go through the
+        sparse, per-sample path either way, so the visible pixels are the same and the rest are
+        not computed. Patches are tested only where they can overlap the view's footprint.
         """
         sc = self.scenario
         shade = float(self._shade(np.float32(sc.ground_plane.normal_ned @ self._sun)))
@@ -481,14 +491,39 @@ class Renderer:
         g = sc.ground
         inv = 1.0 / g.scale_m_px
         lod = self._lod(t0, np.abs(nd_ground), self._ray_norm, np.float32(inv))
-        planes = sample_mip(
-            self._texture(g.texture), pE * np.float32(inv), pN * np.float32(-inv), lod, c[1] * inv, -c[0] * inv
-        )
-        out = _tinted(planes, shade, g.tint_bgr)
-        if sc.patches:
-            gN, gE = pN + np.float32(c[0]), pE + np.float32(c[1])
-            finite = depth < np.inf
+        finite = depth < np.inf
+        sub = None
+        if self._ground_shortcuts and surf is not None and np.ceil(lod.max()) - np.floor(lod.min()) > 2:
+            visible = surf == ID_GROUND
+            if np.count_nonzero(visible) < _GATHER_GROUND_BELOW * visible.size:
+                sub = np.flatnonzero(visible)
+        if sub is None:
+            planes = sample_mip(
+                self._texture(g.texture), pE * np.float32(inv), pN * np.float32(-inv), lod, c[1] * inv, -c[0] * inv
+            )
+            out = _tinted(planes, shade, g.tint_bgr)
+        else:
+            vals = sample_mip(
+                self._texture(g.texture), pE.ravel()[sub] * np.float32(inv), pN.ravel()[sub] * np.float32(-inv),
+                lod.ravel()[sub], c[1] * inv, -c[0] * inv,
+            )
+            out = [np.zeros(depth.shape, np.float32) for _ in range(3)]
+            for o, col in zip(out, _tinted(vals, shade, g.tint_bgr)):
+                o.ravel()[sub] = col
+        if not sc.patches:
+            return out
+        gN, gE = pN + np.float32(c[0]), pE + np.float32(c[1])
+        if sub is not None:
+            finite = finite & visible
+        n_lo, n_hi, e_lo, e_hi = -np.inf, np.inf, -np.inf, np.inf
+        if self._ground_shortcuts:
+            if not finite.any():
+                return out
+            n_lo, n_hi = float(np.min(gN, where=finite, initial=np.inf)), float(np.max(gN, where=finite, initial=-np.inf))
+            e_lo, e_hi = float(np.min(gE, where=finite, initial=np.inf)), float(np.max(gE, where=finite, initial=-np.inf))
         for p in sc.patches:
+            if p.north_m[0] > n_hi or p.north_m[1] < n_lo or p.east_m[0] > e_hi or p.east_m[1] < e_lo:
+                continue  # nowhere in view
             inside = (gN >= p.north_m[0]) & (gN <= p.north_m[1]) & (gE >= p.east_m[0]) & (gE <= p.east_m[1])
             inside &= finite
             flat = np.flatnonzero(inside)
