@@ -108,3 +108,22 @@ def test_texture_contrast_is_unchanged_by_shadow():
     bound = log_a.mean()
     assert d_con.mean() < bound, (d_con.mean(), bound)
     assert d_raw.mean() > 2 * bound, (d_raw.mean(), bound)
+
+
+@pytest.mark.parametrize("sigma", [2.0, 3.0])
+def test_local_colour_is_the_gaussian_mean_of_the_pixels(sigma):
+    # white noise of std s: a 2-D Gaussian mean over it has std s / (2 σ √π) (the kernel's
+    # energy 1 / (4 π σ²)), and the same mean colour. The blurred field has ~1 independent value
+    # per 4πσ² pixels, ~7000 over the three channels of this image at σ = 3: the std ratio is
+    # then known to ~0.9 %, and 4 % is over four standard errors.
+    rng = np.random.default_rng(2)
+    img = np.clip(np.round(rng.normal(128.0, 30.0, (480, 640, 3))), 0, 255).astype(np.uint8)
+    raw = pixel_features(img, colour_sigma_px=0.0)[20:-20, 20:-20, :3].astype(np.float64)
+    loc = pixel_features(img, colour_sigma_px=sigma)[20:-20, 20:-20, :3].astype(np.float64)
+    ratio = np.sqrt((loc.var((0, 1)) / raw.var((0, 1))).mean())
+    np.testing.assert_allclose(ratio, 1.0 / (2.0 * sigma * np.sqrt(np.pi)), rtol=0.04)
+    np.testing.assert_allclose(loc.mean((0, 1)), raw.mean((0, 1)), rtol=2e-3)
+    # the texture features do not depend on it
+    np.testing.assert_array_equal(pixel_features(img, colour_sigma_px=sigma)[..., 3:], pixel_features(img, colour_sigma_px=0.0)[..., 3:])
+    with pytest.raises(ValueError):
+        pixel_features(img, colour_sigma_px=-1.0)

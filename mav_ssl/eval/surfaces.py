@@ -252,7 +252,8 @@ FULL_GRID = dict(seg_scales=(70.0, 40.0), biases=(0.0, 0.125, 0.25, 0.5, 1.0), r
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,
-             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None, texture_contrast: bool = False) -> dict:
+             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None, texture_contrast: bool = False,
+             colour_sigma_px: float | None = None) -> dict:
     """Run every method on one scenario; returns the JSON-able result dict.
 
     Parameters are chosen on the training images only (:func:`mav_ssl.surfaces.selection.select_parameters`,
@@ -269,6 +270,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
 
     grid = dict(FULL_GRID if grid is None else grid)
     defaults = SurfaceParams(texture_contrast=texture_contrast)
+    if colour_sigma_px is not None:
+        defaults = replace(defaults, colour_sigma_px=float(colour_sigma_px))
     t = {}
     t0 = time.perf_counter()
     camera, plane, train = make_pairs(scenario_name, "train", n_train, seed)
@@ -458,6 +461,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-train", type=int, default=25, help="training images per scenario (paper: 25)")
     parser.add_argument("--n-test", type=int, default=25, help="test images per scenario (paper: 25)")
     parser.add_argument("--quick", action="store_true", help="6 training + 6 test images and small grids, for tests")
+    parser.add_argument("--colour-sigma-px", type=float, default=None, metavar="SIGMA",
+                        help="sigma (px) of the local colour features, for comparison (default: the library's, 0: the pixel's own colour, as the paper)")
     parser.add_argument("--texture-contrast", action="store_true",
                         help="Gabor features as texture contrast (energy over the local luminance) instead of the raw energy, for comparison")
 
@@ -492,14 +497,17 @@ def run(args) -> dict:
         raise ValueError(f"need n_train >= 2 and n_test >= 1, got {n_train}, {n_test}")
     seeds = list(getattr(args, "seeds", None) or [args.seed])
     grid = QUICK_GRID if quick else FULL_GRID
-    from ..surfaces.pipeline import SurfaceClassifier
+    from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams
     from ..surfaces.world_model import WorldModel
+
+    colour_sigma = SurfaceParams().colour_sigma_px if getattr(args, "colour_sigma_px", None) is None else float(args.colour_sigma_px)
 
     # one thread for OpenCV and BLAS throughout: the machine is shared, and multi-threaded BLAS on
     # small matrices only spins
     cv2.setNumThreads(1)
     result = {"suite": "surfaces", "seed": seeds[0], "n_train": n_train, "n_test": n_test, "quick": bool(quick),
               "texture_contrast": bool(getattr(args, "texture_contrast", False)),
+              "colour_sigma_px": colour_sigma,
               "grid": {k: list(v) for k, v in grid.items()}, "scenarios": {}}
     runs = {}
     with threadpool_limits(1):
@@ -509,7 +517,8 @@ def run(args) -> dict:
                 _log(f"eval surfaces: {name}, seed {seed} ({n_train} train + {n_test} test pairs)")
                 r = evaluate(name, n_train, n_test, seed, grid=grid, n_folds=2 if quick else 3, n_anneal=2 if quick else 8,
                              schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None,
-                             texture_contrast=bool(getattr(args, "texture_contrast", False)))
+                             texture_contrast=bool(getattr(args, "texture_contrast", False)),
+                             colour_sigma_px=colour_sigma)
                 res[name] = r
                 for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
                     te = r["methods"][meth]["test"]
@@ -528,7 +537,6 @@ def run(args) -> dict:
         # classifier the evaluation chose for it
         name = names[0]
         sel = result["scenarios"][name]["selection"]
-        from ..surfaces.pipeline import SurfaceParams
 
         n_fps = 3 if quick else 10
         camera, plane, pairs = make_pairs(name, "test", n_fps, seeds[0] + 1)
@@ -539,7 +547,7 @@ def run(args) -> dict:
                                edge_c=sel["mrf"]["edge_c"], obstacle_bias=sel["mrf"]["obstacle_bias"],
                                kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
                                kappa_motion=sel["mrf_motion"]["kappa_motion"],
-                               texture_contrast=bool(getattr(args, "texture_contrast", False)))
+                               texture_contrast=bool(getattr(args, "texture_contrast", False)), colour_sigma_px=colour_sigma)
         frs = [SurfaceClassifier(WorldModel(), params).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})

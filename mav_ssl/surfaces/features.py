@@ -10,6 +10,16 @@ same as a DFT implementation and without its wrap-around at the borders.
 Feature units: colour channels are divided by 255; Gabor magnitudes m (grey levels) become
 ``log1p(m / 8)`` because texture energies are heavy-tailed and a Gaussian fits their log better.
 
+Local colour (optional, ``colour_sigma_px`` > 0; off by default). The colour features become the
+image blurred by a Gaussian, the local tint rather than the pixel's own. A textured surface's pixels
+scatter widely in colour (light and dark blades of grass), and that scatter becomes the covariance
+C(n) against which the paper's eq. 2 measures a region's *mean* colour, so a hedge at two thirds of
+the lawn's brightness lies well inside the lawn's pixel ellipsoid; blurring (linear: region means
+change only within ~σ of a boundary) shrinks that covariance to the variation of the local tint.
+At σ = 3 px it raised the landing field's world-model and appearance-MRF J on four development
+seeds, but lowered all three methods on the reported seed and the motion-aware MRF on three of five
+seeds, so it is off by default (docs/surfaces.md, "Local colour").
+
 Texture contrast (optional, ``contrast=True``; off by default). Each magnitude is divided by the
 local mean luminance L under that filter's own envelope and rescaled to mid-grey,
 m · (128 + f) / (L + f), f = 8 grey levels (``CONTRAST_FLOOR_GREY``, so that near-black regions
@@ -37,6 +47,8 @@ import numpy as np
 __all__ = ["GaborBank", "north_in_image_deg", "pixel_features", "region_means", "region_gaussians", "N_COLOUR"]
 
 N_COLOUR = 3
+#: σ (pixels) of the local colour; 0: the pixel's own colour, as the paper (see the module notes)
+COLOUR_SIGMA_PX = 0.0
 #: grey levels added to the local luminance before the Gabor energy is divided by it, so that
 #: near-black regions do not turn sensor noise into strong texture
 CONTRAST_FLOOR_GREY = 8.0
@@ -232,13 +244,16 @@ def north_in_image_deg(R_ned_cam: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(n_cam[1], n_cam[0])))
 
 
-def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contrast: bool = False) -> np.ndarray:
-    """(H, W, 3 + n_filters) float32 features: B, G, R / 255 then log1p(Gabor energy / 8).
+def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contrast: bool = False,
+                   colour_sigma_px: float = COLOUR_SIGMA_PX) -> np.ndarray:
+    """(H, W, 3 + n_filters) float32 features: local B, G, R / 255 then log1p(Gabor energy / 8).
 
     Parameters
     ----------
     image_bgr : (H, W, 3) uint8 BGR image.
     bank : the Gabor bank (default: the paper's 5 × 4).
+    colour_sigma_px : σ (pixels) of the Gaussian that gives each pixel its local colour (see the
+        module notes); 0: the pixel's own colour.
     contrast : False (default): the raw magnitude m. True: the texture contrast, the magnitude
         relative to the local mean luminance under the filter's own envelope, rescaled to
         mid-grey: m · (128 + f) / (L + f), with L that mean and f = ``CONTRAST_FLOOR_GREY`` (see
@@ -262,8 +277,12 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contras
     # per plane and one interleaving merge at the end: cv2.log is vectorised (numpy's float32
     # log1p costs ~16 ms here) and strided writes into a (H, W, d) array cost more than the math
     tex = [cv2.log(cv2.add(m, 1.0)) for m in planes]
-    col = cv2.split(cv2.multiply(img.astype(np.float32), 1.0 / 255.0))
-    return cv2.merge(list(col) + tex)
+    col = cv2.multiply(img.astype(np.float32), 1.0 / 255.0)
+    if colour_sigma_px < 0 or not np.isfinite(colour_sigma_px):
+        raise ValueError(f"colour_sigma_px must be >= 0, got {colour_sigma_px}")
+    if colour_sigma_px > 0:
+        col = cv2.GaussianBlur(col, (0, 0), float(colour_sigma_px), borderType=cv2.BORDER_REFLECT101)
+    return cv2.merge(list(cv2.split(col)) + tex)
 
 
 def _sum_by_label(labels_flat: np.ndarray, X: np.ndarray, n: int) -> np.ndarray:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .features import GaborBank, pixel_features, region_gaussians, region_means
+from .features import COLOUR_SIGMA_PX, GaborBank, pixel_features, region_gaussians, region_means
 from .gaussians import GaussianSet
 from .mrf import MRFProblem, energy, gibbs_anneal, local_field, solve_graphcut
 from .motion import MotionCue
@@ -46,6 +46,9 @@ class SurfaceParams:
     """Parameters of the classifier (units in brackets).
 
     seg_scale, seg_sigma, seg_min_size_px, seg_downsample : EGBIS (see ``superpixels.segment``).
+    colour_sigma_px : σ of the local colour features (pixels; ``features.pixel_features``); 0 (default)
+        is the paper's per-pixel colour. Measured, not a gain on every seed (docs/surfaces.md,
+        "Local colour").
     texture_contrast : the Gabor features measure texture contrast (energy relative to the local
         luminance, ``features.pixel_features``) rather than raw energy, so that a surface in shadow
         has the texture it has in sun. Off by default: measured, it did not help the motion-aware
@@ -80,6 +83,7 @@ class SurfaceParams:
     seg_sigma: float = 0.5
     seg_min_size_px: int = 40
     seg_downsample: int = 3
+    colour_sigma_px: float = COLOUR_SIGMA_PX
     texture_contrast: bool = False
     beta: float = 0.5
     obstacle_bias: float = 0.0
@@ -203,7 +207,7 @@ def describe(image_bgr: np.ndarray, params: SurfaceParams | None = None, bank: G
         raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
     sp = segment(img, scale=p.seg_scale, sigma=p.seg_sigma, min_size_px=p.seg_min_size_px, downsample=p.seg_downsample)
     graph = region_graph(sp.labels)
-    feats = pixel_features(img, bank, contrast=p.texture_contrast)
+    feats = pixel_features(img, bank, contrast=p.texture_contrast, colour_sigma_px=p.colour_sigma_px)
     counts, means = region_means(feats, sp.labels, sp.n)
     u = graph.boundary_mean(sobel_magnitude(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)))
     return RegionFrame(sp, graph, feats, counts, means, u)
