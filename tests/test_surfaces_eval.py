@@ -108,3 +108,19 @@ def test_eval_surfaces_quick_end_to_end():
     sp = r["speed"]
     assert sp["size"] == [320, 240] and sp["fps"] > 0 and sp["fps_thread_cpu"] > 0 and sp["fps_with_motion"] > 0
     assert r["fps"] == sp["fps"]
+
+
+def test_seed_summary_counts_and_spreads():
+    from mav_ssl.eval.surfaces import _seed_summary
+
+    def run(J, ok):
+        acc = {"youden_J_test": dict(zip(("world_model", "mrf", "mrf_motion", "self_supervised"), J)),
+               "mrf_test_tpr>=0.95_and_fpr<=0.05": ok, "mrf_beats_world_model(J)": J[1] > J[0]}
+        return {"scenarios": {"s": {"acceptance": acc}}}
+
+    runs = {0: run((0.8, 0.85, 0.9, 0.5), False), 1: run((0.8, 0.78, 0.88, 0.6), True), 2: run((0.7, 0.8, 0.79, 0.4), False)}
+    tab = _seed_summary(runs)["s"]
+    assert tab["acceptance_passed_in"] == {"mrf_test_tpr>=0.95_and_fpr<=0.05": "1/3", "mrf_beats_world_model(J)": "2/3"}
+    d = tab["mrf_minus_world_model"]
+    assert d["positive_in"] == "2/3" and np.isclose(d["min"], -0.02) and np.isclose(d["max"], 0.1)
+    assert np.isclose(tab["mrf_motion_minus_mrf"]["mean"], np.mean([0.05, 0.10, -0.01]))

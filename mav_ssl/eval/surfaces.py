@@ -482,6 +482,9 @@ def _seed_summary(runs: dict) -> dict:
         for key, d in (("mrf_minus_world_model", d1), ("mrf_motion_minus_mrf", d2)):
             tab[key] = {"mean": float(np.mean(d)), "min": float(np.min(d)), "max": float(np.max(d)),
                         "positive_in": f"{sum(x > 0 for x in d)}/{len(d)}"}
+        # every acceptance check, as the number of seeds that pass it
+        checks = [r["scenarios"][name]["acceptance"] for r in runs.values()]
+        tab["acceptance_passed_in"] = {k: f"{sum(bool(c[k]) for c in checks)}/{len(checks)}" for k in checks[0] if k != "youden_J_test"}
         out[name] = tab
     return out
 
@@ -532,6 +535,7 @@ def run(args) -> dict:
             result["seed_summary"] = _seed_summary(runs)
             for name, tab in result["seed_summary"].items():
                 _log(f"  {name}: mrf-world_model J {tab['mrf_minus_world_model']}, mrf_motion-mrf J {tab['mrf_motion_minus_mrf']}")
+                _log(f"  {name}: acceptance checks passed in {tab['acceptance_passed_in']}")
 
         # speed on the landing field's frames (downward camera, the product's case), with the
         # classifier the evaluation chose for it
