@@ -59,7 +59,8 @@ def frames(scn, seed, k):
     out = {}
     for split, ps in (("train", tr), ("test", te)):
         fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
-        cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src)[0] for q, f in zip(ps, fr)]
+        cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src, rng=(seed, int(split == "test"), i))[0]
+                for i, (q, f) in enumerate(zip(ps, fr))]
         out[split] = (fr, cues, [q.ground0 for q in ps])
     pickle.dump(out, open(fn, "wb"))
     return out

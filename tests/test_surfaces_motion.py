@@ -131,3 +131,19 @@ def test_similarity_and_zeta_separate_moving_patch_from_ground():
         motion_cue(g0, g1, mx, my, labels, 4, threshold=8.0, sigma_min=6.0)
     s, tex = patch_similarity(g0, g0)
     np.testing.assert_allclose(s, tex, rtol=1e-3, atol=1e-2)  # identical patches: ncc = 1
+
+
+def test_flowfit_motion_cue_is_reproducible_for_a_seed():
+    # the downward camera's cue goes through the planar fit's RANSAC: with the same seed it must be
+    # the same cue, run after run (an unseeded RANSAC made the evaluation's motion figures drift)
+    from mav_ssl.eval.surfaces import make_pairs, motion_for_pair
+    from mav_ssl.surfaces.pipeline import describe
+
+    cam, plane, pairs = make_pairs("landing_field_surfaces", "test", 3, 0)
+    for i, p in enumerate(pairs):
+        f = describe(p.image0)
+        a, _ = motion_for_pair(p, cam, plane, f.superpixels.labels, f.superpixels.n, "flowfit", rng=(0, 1, i))
+        b, _ = motion_for_pair(p, cam, plane, f.superpixels.labels, f.superpixels.n, "flowfit", rng=(0, 1, i))
+        assert a.valid == b.valid
+        np.testing.assert_array_equal(a.agreement, b.agreement)
+        np.testing.assert_array_equal(a.inconsistent, b.inconsistent)

@@ -194,9 +194,11 @@ def make_pairs(scenario_name: str, split: str, n: int, seed: int = 0):
 
 
 def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndarray, n_regions: int, source: str,
-                    cue_kw: dict | None = None):
+                    cue_kw: dict | None = None, rng=0):
     """The motion cue of a pair: ``source`` "odometry" (ground homography) or "flowfit" (planar fit).
 
+    ``rng``: seed (int or sequence) or ``numpy.random.Generator`` of the planar fit's RANSAC, so that
+    a pair's cue is reproducible; the evaluation gives every pair its own seed.
     Returns ``(MotionCue, FOECheck)``; the cue is invalid (with the reason) when the FOE check fails.
     """
     from ..surfaces.motion import (MotionCue, foe_check, homography_from_poses, homography_map, motion_cue,
@@ -228,7 +230,7 @@ def motion_for_pair(pair: FramePair, camera: CameraModel, plane, labels: np.ndar
         foe = foe_check(der.points0_px, der.points1_px, camera, c01_odo)
         if not foe.valid:
             return MotionCue.invalid(n_regions, (H, W), foe.reason), foe
-        fit = fit_planar_flow(der.points0_px, der.flow_px, camera, der.dt_s, model="linear")
+        fit = fit_planar_flow(der.points0_px, der.flow_px, camera, der.dt_s, model="linear", rng=rng)
         if not fit.valid:
             return MotionCue.invalid(n_regions, (H, W), f"planar fit: {fit.reason}"), foe
         _, h_m = plane_in_camera(plane, pair.R_ned_cam0, pair.c_ned0)  # the rangefinder's job
@@ -293,7 +295,9 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
         p_seg = replace(defaults, seg_scale=float(k_seg))
         clf0 = SurfaceClassifier(WorldModel(), p_seg)
         fr_k = [clf0.describe(p.image0, p.north_deg0) for p in train]
-        cues_k = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(train, fr_k)]
+        # one RANSAC seed per pair (the same for every segmentation: the fit does not depend on it)
+        cues_k = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source, rng=(seed, 0, i))
+                  for i, (p, f) in enumerate(zip(train, fr_k))]
         t["describe_and_motion"] += time.perf_counter() - t1
         t1 = time.perf_counter()
         lab_k = [labelled_gaussians(f, m) for f, m in zip(fr_k, masks_train)]
@@ -306,7 +310,8 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     t1 = time.perf_counter()
     clf0 = SurfaceClassifier(WorldModel(), sel.mrf_params)
     fr_test = [clf0.describe(p.image0, p.north_deg0) for p in test]
-    cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source) for p, f in zip(test, fr_test)]
+    cues_test = [motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source, rng=(seed, 1, i))
+                 for i, (p, f) in enumerate(zip(test, fr_test))]
     t["describe_and_motion"] += time.perf_counter() - t1
     t1 = time.perf_counter()
     G = GaussianSet.concat([g for g, _ in labelled])
@@ -441,9 +446,10 @@ def measure_fps(pairs, camera, plane, clf, source: str, n: int = 10) -> dict:
             clf.classify(p.image0, north_deg=p.north_deg0)
         cpu, wall = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
         c0, w0 = time.thread_time(), time.perf_counter()
+        rng = np.random.default_rng(0)
         for p in sel:
             f = clf.describe(p.image0, p.north_deg0)
-            cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source)
+            cue, _ = motion_for_pair(p, camera, plane, f.superpixels.labels, f.superpixels.n, source, rng=rng)
             clf.classify(frame=f, motion=cue)
         cpu_m, wall_m = (time.thread_time() - c0) / len(sel), (time.perf_counter() - w0) / len(sel)
     return {"fps": 1.0 / wall, "fps_thread_cpu": 1.0 / cpu, "fps_with_motion": 1.0 / wall_m,
@@ -558,7 +564,8 @@ def run(args) -> dict:
         source = "odometry" if name == "corridor" else "flowfit"
         from ..surfaces.motion_model import MotionLikelihood
 
-        cues_t = [motion_for_pair(p, cam_t, plane, f.superpixels.labels, f.superpixels.n, source)[0] for p, f in zip(tr, frs)]
+        cues_t = [motion_for_pair(p, cam_t, plane, f.superpixels.labels, f.superpixels.n, source, rng=(seeds[0], 0, i))[0]
+                  for i, (p, f) in enumerate(zip(tr, frs))]
         mm = MotionLikelihood().fit_frames(frs, [p.ground0 for p in tr], cues_t) if any(c.valid for c in cues_t) else None
         clf = SurfaceClassifier(wm, params, motion_model=mm)
         sp = measure_fps(pairs, camera, plane, clf, source, n=n_fps)
