@@ -488,6 +488,18 @@ def test_ground_gathers_and_patch_culling_change_nothing(scenario, n_poses):
         assert covered >= n_poses // 2  # the gathered path did run
 
 
+def test_ground_shortcuts_change_nothing_on_magnified_ground():
+    # low views over magnified texture (lods below 0, which the sampler clips to level 0) with a box
+    # covering most of them: the shortcuts must change nothing here either
+    sc = world([box(0.0, 0.3, 1.2, 0.8, 0.3)], slope=(0.02, 0.0))
+    fast, slow = Renderer(sc, CAM), _NoGroundShortcuts(sc, CAM)
+    for h, pitch in ((1.0, 0.4), (0.9, 0.3), (1.1, 0.5)):
+        R, c = camera_pose(np.array([0.0, 0.0, -h]), euler_to_R(0.0, pitch, 0.3), CAM)
+        a, b = fast.render(R, c, noise=False), slow.render(R, c, noise=False)
+        assert (a.obstacle_id >= 0).mean() > 0.2
+        np.testing.assert_array_equal(a.image, b.image)
+
+
 def test_render_flight_follows_the_flight():
     from mav_ssl.sim import make_flight
 

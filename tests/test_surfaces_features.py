@@ -123,7 +123,9 @@ def test_local_colour_is_the_gaussian_mean_of_the_pixels(sigma):
     ratio = np.sqrt((loc.var((0, 1)) / raw.var((0, 1))).mean())
     np.testing.assert_allclose(ratio, 1.0 / (2.0 * sigma * np.sqrt(np.pi)), rtol=0.04)
     np.testing.assert_allclose(loc.mean((0, 1)), raw.mean((0, 1)), rtol=2e-3)
-    # the texture features do not depend on it
-    np.testing.assert_array_equal(pixel_features(img, colour_sigma_px=sigma)[..., 3:], pixel_features(img, colour_sigma_px=0.0)[..., 3:])
+    # the texture features do not depend on it (to the last bit or so: OpenCV's filters may take
+    # differently vectorised paths from call to call)
+    np.testing.assert_allclose(pixel_features(img, colour_sigma_px=sigma)[..., 3:], pixel_features(img, colour_sigma_px=0.0)[..., 3:],
+                               rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError):
         pixel_features(img, colour_sigma_px=-1.0)

@@ -492,20 +492,23 @@ class Renderer:
         inv = 1.0 / g.scale_m_px
         lod = self._lod(t0, np.abs(nd_ground), self._ray_norm, np.float32(inv))
         finite = depth < np.inf
+        tex = self._texture(g.texture)
         sub = None
-        if self._ground_shortcuts and surf is not None and np.ceil(lod.max()) - np.floor(lod.min()) > 2:
-            visible = surf == ID_GROUND
-            if np.count_nonzero(visible) < _GATHER_GROUND_BELOW * visible.size:
-                sub = np.flatnonzero(visible)
+        if self._ground_shortcuts and surf is not None:
+            # the whole-frame path samples per sample too only where sample_mip would: lods (clipped
+            # as it clips them) spanning more than three levels
+            top = np.float32(tex.n_levels - 1)
+            lo, hi = np.clip(lod.min(), 0.0, top), np.clip(lod.max(), 0.0, top)
+            if np.ceil(hi) - np.floor(lo) > 2:
+                visible = surf == ID_GROUND
+                if np.count_nonzero(visible) < _GATHER_GROUND_BELOW * visible.size:
+                    sub = np.flatnonzero(visible)
         if sub is None:
-            planes = sample_mip(
-                self._texture(g.texture), pE * np.float32(inv), pN * np.float32(-inv), lod, c[1] * inv, -c[0] * inv
-            )
+            planes = sample_mip(tex, pE * np.float32(inv), pN * np.float32(-inv), lod, c[1] * inv, -c[0] * inv)
             out = _tinted(planes, shade, g.tint_bgr)
         else:
             vals = sample_mip(
-                self._texture(g.texture), pE.ravel()[sub] * np.float32(inv), pN.ravel()[sub] * np.float32(-inv),
-                lod.ravel()[sub], c[1] * inv, -c[0] * inv,
+                tex, pE.ravel()[sub] * np.float32(inv), pN.ravel()[sub] * np.float32(-inv), lod.ravel()[sub], c[1] * inv, -c[0] * inv
             )
             out = [np.zeros(depth.shape, np.float32) for _ in range(3)]
             for o, col in zip(out, _tinted(vals, shade, g.tint_bgr)):

@@ -9,6 +9,7 @@ same as a DFT implementation and without its wrap-around at the borders.
 
 Feature units: colour channels are divided by 255; Gabor magnitudes m (grey levels) become
 ``log1p(m / 8)`` because texture energies are heavy-tailed and a Gaussian fits their log better.
+Both end up with within-region spreads of ~0.02–0.3, so one isotropic regulariser suits all.
 
 Local colour (optional, ``colour_sigma_px`` > 0; off by default). The colour features become the
 image blurred by a Gaussian, the local tint rather than the pixel's own. A textured surface's pixels
@@ -25,7 +26,7 @@ local mean luminance L under that filter's own envelope and rescaled to mid-grey
 m · (128 + f) / (L + f), f = 8 grey levels (``CONTRAST_FLOOR_GREY``, so that near-black regions
 do not turn sensor noise into texture). A change of illumination (a shadow, the camera's exposure)
 then scales energy and luminance alike and leaves the texture features as they were. On the
-landing field it helped the appearance MRF on four of five seeds but not the world model alone nor
+landing field it helped the appearance MRF on five of six seeds but not the world model alone nor
 the motion-aware MRF, the product's classifier (docs/surfaces.md, "Texture contrast"), so the raw
 energy stays the default.
 
@@ -246,7 +247,7 @@ def north_in_image_deg(R_ned_cam: np.ndarray) -> float:
 
 def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contrast: bool = False,
                    colour_sigma_px: float = COLOUR_SIGMA_PX) -> np.ndarray:
-    """(H, W, 3 + n_filters) float32 features: local B, G, R / 255 then log1p(Gabor energy / 8).
+    """(H, W, 3 + n_filters) float32 features: B, G, R / 255 then log1p(Gabor energy / 8).
 
     Parameters
     ----------
@@ -262,6 +263,8 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contras
     img = np.asarray(image_bgr)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image_bgr must be HxWx3 uint8, got {img.shape} {img.dtype}")
+    if not (np.isfinite(colour_sigma_px) and colour_sigma_px >= 0):
+        raise ValueError(f"colour_sigma_px must be >= 0, got {colour_sigma_px}")
     bank = bank or GaborBank()
     # the ÷8 is applied to the image: the magnitudes are linear in it (one plane scaled, not 20)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) * np.float32(0.125)
@@ -278,8 +281,6 @@ def pixel_features(image_bgr: np.ndarray, bank: GaborBank | None = None, contras
     # log1p costs ~16 ms here) and strided writes into a (H, W, d) array cost more than the math
     tex = [cv2.log(cv2.add(m, 1.0)) for m in planes]
     col = cv2.multiply(img.astype(np.float32), 1.0 / 255.0)
-    if colour_sigma_px < 0 or not np.isfinite(colour_sigma_px):
-        raise ValueError(f"colour_sigma_px must be >= 0, got {colour_sigma_px}")
     if colour_sigma_px > 0:
         col = cv2.GaussianBlur(col, (0, 0), float(colour_sigma_px), borderType=cv2.BORDER_REFLECT101)
     return cv2.merge(list(cv2.split(col)) + tex)
