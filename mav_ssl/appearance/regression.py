@@ -204,7 +204,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self._init(X.shape[1])
         self._learn(X, y, record=False)
         if self.noise_weighting and self.solver == "ridge" and self._n_buf >= 4:
-            order = (self._head - self._n_buf + np.arange(self._n_buf)) % self._bufX.shape[0]
+            order = self._buffer_order()
             Xb, yb = self._bufX[order].copy(), self._bufy[order].copy()
             pred = self.predict(Xb)
             noise = _fit_noise_model(pred, np.abs(yb - pred))
@@ -266,6 +266,10 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
         self._P = 0.5 * (self._P + self._P.T)  # keep it symmetric against round-off
         self.coef_ = self._w[:-1].copy()
         self.intercept_ = float(self._w[-1])
+
+    def _buffer_order(self) -> np.ndarray:
+        """Indices of the ring buffer's samples, oldest first."""
+        return (self._head - self._n_buf + np.arange(self._n_buf)) % self._bufX.shape[0]
 
     def _buffer_add(self, x, t, w: float = 1.0):
         B = self._bufX.shape[0]
@@ -339,7 +343,7 @@ class LinearRoughnessRegressor(_HeldOutMixin, RegressorMixin, BaseEstimator):
             raise ValueError("nothing to save: not fitted")
         arrays = {"coef": self.coef_, "err_pred": self._err_pred, "err_true": self._err_true}
         if self.solver == "ridge":
-            order = (self._head - self._n_buf + np.arange(self._n_buf)) % self._bufX.shape[0]
+            order = self._buffer_order()
             arrays.update(bufX=self._bufX[order], bufy=self._bufy[order], bufw=self._bufw[order])
         else:
             arrays.update(w=self._w, P=self._P)

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -254,16 +254,15 @@ FULL_GRID = dict(seg_scales=(70.0, 40.0), biases=(0.0, 0.125, 0.25, 0.5, 1.0), r
 
 
 def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int = 0, n_labelled_ssl: int = 2,
-             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None, texture_contrast: bool = False,
-             colour_sigma_px: float | None = None) -> dict:
+             grid: dict | None = None, n_folds: int = 3, n_anneal: int = 8, schedules=None,
+             features: SurfaceParams | None = None) -> dict:
     """Run every method on one scenario; returns the JSON-able result dict.
 
     Parameters are chosen on the training images only (:func:`mav_ssl.surfaces.selection.select_parameters`,
     ``n_folds``-fold cross-validation over ``grid``; the Gibbs schedule on ``n_anneal`` training
-    images); test images are used for nothing but the figures.
+    images); test images are used for nothing but the figures. ``features``: a SurfaceParams whose
+    feature options (colour σ, texture contrast) every method uses (default SurfaceParams()).
     """
-    from dataclasses import replace
-
     from ..surfaces.gaussians import GaussianSet
     from ..surfaces.mrf import energy, gibbs_anneal
     from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams, fit_world_model, labelled_gaussians
@@ -271,9 +270,7 @@ def evaluate(scenario_name: str, n_train: int = 25, n_test: int = 25, seed: int 
     from ..surfaces.world_model import WorldModel
 
     grid = dict(FULL_GRID if grid is None else grid)
-    defaults = SurfaceParams(texture_contrast=texture_contrast)
-    if colour_sigma_px is not None:
-        defaults = replace(defaults, colour_sigma_px=float(colour_sigma_px))
+    defaults = features or SurfaceParams()   # the feature options; the MRF's parameters are chosen below
     t = {}
     t0 = time.perf_counter()
     camera, plane, train = make_pairs(scenario_name, "train", n_train, seed)
@@ -509,14 +506,16 @@ def run(args) -> dict:
     from ..surfaces.pipeline import SurfaceClassifier, SurfaceParams
     from ..surfaces.world_model import WorldModel
 
-    colour_sigma = SurfaceParams().colour_sigma_px if getattr(args, "colour_sigma_px", None) is None else float(args.colour_sigma_px)
+    # the feature options of the command line, for every scenario and the speed measurement
+    features = SurfaceParams(texture_contrast=bool(getattr(args, "texture_contrast", False)))
+    if getattr(args, "colour_sigma_px", None) is not None:
+        features = replace(features, colour_sigma_px=float(args.colour_sigma_px))
 
     # one thread for OpenCV and BLAS throughout: the machine is shared, and multi-threaded BLAS on
     # small matrices only spins
     cv2.setNumThreads(1)
     result = {"suite": "surfaces", "seed": seeds[0], "n_train": n_train, "n_test": n_test, "quick": bool(quick),
-              "texture_contrast": bool(getattr(args, "texture_contrast", False)),
-              "colour_sigma_px": colour_sigma,
+              "texture_contrast": features.texture_contrast, "colour_sigma_px": features.colour_sigma_px,
               "grid": {k: list(v) for k, v in grid.items()}, "scenarios": {}}
     runs = {}
     with threadpool_limits(1):
@@ -525,9 +524,7 @@ def run(args) -> dict:
             for name in names:
                 _log(f"eval surfaces: {name}, seed {seed} ({n_train} train + {n_test} test pairs)")
                 r = evaluate(name, n_train, n_test, seed, grid=grid, n_folds=2 if quick else 3, n_anneal=2 if quick else 8,
-                             schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None,
-                             texture_contrast=bool(getattr(args, "texture_contrast", False)),
-                             colour_sigma_px=colour_sigma)
+                             schedules=((1.0, 0.02, 30), (4.0, 0.02, 30)) if quick else None, features=features)
                 res[name] = r
                 for meth in ("world_model", "mrf", "mrf_motion", "self_supervised"):
                     te = r["methods"][meth]["test"]
@@ -553,11 +550,10 @@ def run(args) -> dict:
         cam_t, _, tr = make_pairs(name, "train", 4 if quick else 8, seeds[0])
         from ..surfaces.pipeline import fit_world_model
 
-        params = SurfaceParams(seg_scale=sel["segmentation"]["seg_scale"], weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"],
-                               edge_c=sel["mrf"]["edge_c"], obstacle_bias=sel["mrf"]["obstacle_bias"],
-                               kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
-                               kappa_motion=sel["mrf_motion"]["kappa_motion"],
-                               texture_contrast=bool(getattr(args, "texture_contrast", False)), colour_sigma_px=colour_sigma)
+        params = replace(features, seg_scale=sel["segmentation"]["seg_scale"], weighting=sel["mrf"]["weighting"], beta=sel["mrf_motion"]["beta"],
+                         edge_c=sel["mrf"]["edge_c"], obstacle_bias=sel["mrf"]["obstacle_bias"],
+                         kappa_ground=sel["mrf_motion"]["kappa_ground"], kappa_obstacle=sel["mrf_motion"]["kappa_obstacle"],
+                         kappa_motion=sel["mrf_motion"]["kappa_motion"])
         frs = [SurfaceClassifier(WorldModel(), params).describe(p.image0, p.north_deg0) for p in tr]
         wm, _ = fit_world_model(frs, [p.ground0 for p in tr], radii=(sel["world_model"]["merge_radius"],),
                                 model_kw={"max_per_label": sel["world_model"]["max_per_label"]})
