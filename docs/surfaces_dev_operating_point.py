@@ -8,23 +8,33 @@ figures are printed by nothing here). Rendered pairs and described frames are ca
     python docs/surfaces_dev_operating_point.py calib   --scenario corridor --seeds 1 2
     python docs/surfaces_dev_operating_point.py bias    --seeds 1 2 3 4 5 --seg-scale 40
     python docs/surfaces_dev_operating_point.py wm-bias --seeds 1 2
+    python docs/surfaces_dev_operating_point.py seg     --seeds 1 2 3 4          # EGBIS resolution and k
+    python docs/surfaces_dev_operating_point.py bank    --seeds 1 2 3 4 --seg-scale 40   # metric Gabor bank
+    python docs/surfaces_dev_operating_point.py cap     --seeds 1 2 3 4 --seg-scale 40   # world-model size
+    python docs/surfaces_dev_operating_point.py seen    --seeds 1 2 3 4 --seg-scale 40   # "seen environment"
+    python docs/surfaces_dev_operating_point.py views   --seeds 1 --seg-scale 40         # errors per test view
 
 ``calib``: Platt calibration of π λ on the CV folds (with and without class balance), the MRF on
 the calibrated field, and the learnt motion ratio added at weight 1. ``bias``: the MRF's (β, c, b)
 chosen by several criteria (J; TPR - w FPR, w = 2, 3; "np": max TPR subject to CV FPR <= 0.05),
 with the motion ratio at weight 1 on top. ``wm-bias``: the world model with its own CV bias.
+``seg``, ``bank``, ``cap``: segmentation, Gabor bank and world-model size variants, each with the
+MRF's (β, c, b) chosen by CV J (area weighting) and the motion ratio at weight 1. ``seen``: new
+views of the training half (the paper's "seen environment") against the test half. ``views``:
+each test view's share of the FPR and TPR means.
 """
 import argparse
 import os
 import pickle
 import sys
+from dataclasses import replace
 
 import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mav_ssl.eval.surfaces import make_pairs, motion_for_pair
-from mav_ssl.surfaces.features import GaborBank
+from mav_ssl.surfaces.features import GaborBank, region_means
 from mav_ssl.surfaces.gaussians import GaussianSet
 from mav_ssl.surfaces.motion_model import MotionLikelihood, region_truth
 from mav_ssl.surfaces.mrf import MRFProblem, solve_graphcut
@@ -49,16 +59,38 @@ def pairs(scn, seed):
     return cam, plane, tr, te
 
 
-def frames(scn, seed, k):
-    fn = f"{CACHE}/frames_{scn}_{seed}_k{k:g}.pkl"
+def _bank_features(q, bank, seed, split, i):
+    """Features of a pair's frame 0 with the Gabor bank ``bank``: "pixel" (the package's), "metric"
+    (wavelengths λ·h_ref/h from a rangefinder height with 3 % noise, h_ref = 6.4 m, ≥ 2 px) or
+    "dual" (both banks, 43 features)."""
+    from mav_ssl.surfaces.features import pixel_features
+
+    h = -q.c_ned0[2] * (1.0 + 0.03 * np.random.default_rng([seed, split, i, 7]).standard_normal())
+    metric = GaborBank(wavelengths_px=tuple(max(2.0, lam * 6.4 / h) for lam in GaborBank().wavelengths_px))
+    steer = (lambda b: b.steered(q.north_deg0)) if q.north_deg0 is not None else (lambda b: b)
+    if bank == "metric":
+        return pixel_features(q.image0, steer(metric))
+    fp = pixel_features(q.image0, steer(GaborBank()))
+    return np.concatenate([fp, pixel_features(q.image0, steer(metric))[..., 3:]], axis=2)
+
+
+def frames(scn, seed, k, ds=3, bank="pixel"):
+    """Described frames, motion cues and masks of both splits; ``ds``: EGBIS downsampling,
+    ``bank``: see ``_bank_features``."""
+    tag = "" if (ds, bank) == (3, "pixel") else f"_ds{ds}_{bank}"
+    fn = f"{CACHE}/frames_{scn}_{seed}_k{k:g}{tag}.pkl"
     if os.path.exists(fn):
         return pickle.load(open(fn, "rb"))
     cam, plane, tr, te = pairs(scn, seed)
-    p = SurfaceParams(seg_scale=float(k))
+    p = SurfaceParams(seg_scale=float(k), seg_downsample=int(ds))
     src = "odometry" if scn == "corridor" else "flowfit"
     out = {}
     for split, ps in (("train", tr), ("test", te)):
         fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
+        if bank != "pixel":
+            sp = int(split == "test")
+            fr = [replace(f, features=F, means=region_means(F, f.superpixels.labels, f.superpixels.n)[1])
+                  for i, (f, q) in enumerate(zip(fr, ps)) for F in [_bank_features(q, bank, seed, sp, i)]]
         cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src, rng=(seed, int(split == "test"), i))[0]
                 for i, (q, f) in enumerate(zip(ps, fr))]
         out[split] = (fr, cues, [q.ground0 for q in ps])
@@ -90,12 +122,12 @@ def rates(frs, ss, masks, beta, c, bias=0.0, cal=None, mot=None, mms=None, km=0.
     return summarise(cnt)
 
 
-def setup(scn, seed, k):
-    d = frames(scn, seed, k)
+def setup(scn, seed, k, ds=3, bank="pixel", R=1.0, cap=64):
+    d = frames(scn, seed, k, ds, bank)
     fr, cues, masks = d["train"]
     fte, cte, mte = d["test"]
     lab = [labelled_gaussians(f, m) for f, m in zip(fr, masks)]
-    held = held_out_classifications(fr, masks, (1.0,), labelled=lab)[(1.0, 64)]
+    held = held_out_classifications(fr, masks, (R,), labelled=lab, caps=(cap,))[(float(R), int(cap))]
     ss = [score(cl) for cl in held]
     folds = _folds(len(fr), 3)
     mm_f = [None] * len(fr)
@@ -105,9 +137,10 @@ def setup(scn, seed, k):
         for i in hi:
             mm_f[i] = mm
     mm_all = MotionLikelihood().fit_frames(fr, masks, cues)
-    wm = WorldModel(merge_radius=1.0, max_per_label=64).fit(GaussianSet.concat([g for g, _ in lab]), np.concatenate([l for _, l in lab]))
+    wm = WorldModel(merge_radius=R, max_per_label=cap).fit(GaussianSet.concat([g for g, _ in lab]), np.concatenate([l for _, l in lab]))
     ste = [score(wm.classify(f.means)) for f in fte]
-    return dict(fr=fr, cues=cues, masks=masks, ss=ss, mm_f=mm_f, fte=fte, cte=cte, mte=mte, ste=ste, mm_all=mm_all, folds=folds)
+    return dict(fr=fr, cues=cues, masks=masks, ss=ss, mm_f=mm_f, fte=fte, cte=cte, mte=mte, ste=ste, mm_all=mm_all, folds=folds,
+                wm=wm, k=k, ds=ds, bank=bank)
 
 
 def fmt(s):
@@ -206,10 +239,89 @@ def cmd_oracle(scn, seed):
         print(f"{scn} s{seed} {name:18s} oracle: " + "; ".join(row), flush=True)
 
 
+def _oracle_rates(frs, masks):
+    cnt = []
+    for f, m in zip(frs, masks):
+        lab = f.superpixels.labels
+        frac = np.bincount(lab.ravel(), weights=m.ravel(), minlength=f.superpixels.n) / np.maximum(f.superpixels.sizes, 1)
+        cnt.append(image_counts((frac >= 0.5)[lab], m))
+    return summarise(cnt)
+
+
+def _chosen(e):
+    """The MRF's (β, c, b) by CV J on the training images, as the eval chooses them (area weighting)."""
+    sc = {(b, c, bi): rates(e["fr"], e["ss"], e["masks"], b, c, bi) for b in BETAS for c in CS for bi in BIASES}
+    b, c, bi = first_best({kk: v["J"] for kk, v in sc.items()})
+    return (b, c, bi), sc[(b, c, bi)]
+
+
+def _report(name, e):
+    (b, c, bi), cv = _chosen(e)
+    wm = summarise([image_counts((s > 0)[f.superpixels.labels], m) for f, s, m in zip(e["fte"], e["ste"], e["mte"])])
+    te = rates(e["fte"], e["ste"], e["mte"], b, c, bi)
+    tm = rates(e["fte"], e["ste"], e["mte"], b, c, bi, mot=e["cte"], mms=[e["mm_all"]] * 25, km=1.0)
+    regions = np.mean([f.superpixels.n for f in e["fte"]])
+    print(f"{name}: {regions:.0f} regions, oracle dev test {fmt(_oracle_rates(e['fte'], e['mte']))}; beta={b:g} c={c:g} b={bi:g} "
+          f"CV mrf {fmt(cv)} | dev test world model {fmt(wm)}, mrf {fmt(te)}, +motion {fmt(tm)}", flush=True)
+
+
+def cmd_seg(scn, seed):
+    """Segmentation resolution and scale: EGBIS at 1/3 (the package) or 1/2, k ∈ {25, 40, 70, 100}."""
+    for ds, k in ((3, 40), (3, 25), (2, 40), (2, 70), (2, 100)):
+        _report(f"{scn} s{seed} EGBIS 1/{ds} k{k}", setup(scn, seed, k, ds=ds))
+
+
+def cmd_bank(scn, seed, k):
+    """Gabor bank in pixels (the package), in metres on the ground (λ·h_ref/h), or both."""
+    for bank in ("pixel", "metric", "dual"):
+        _report(f"{scn} s{seed} k{k:g} bank {bank}", setup(scn, seed, k, bank=bank))
+
+
+def cmd_cap(scn, seed, k):
+    """World-model size: merge radius R and Gaussians kept per label."""
+    for R, cap in ((1.0, 32), (1.0, 64), (1.0, 128), (1.0, 256), (0.5, 64), (0.5, 256)):
+        _report(f"{scn} s{seed} k{k:g} R={R:g} cap={cap}", setup(scn, seed, k, R=R, cap=cap))
+
+
+def cmd_seen(scn, seed, k):
+    """The paper's "seen environment": 25 new views of the *training* half (poses of seed + 100),
+    classified by the world model and MRF of the seed's training images, against the test half."""
+    e = setup(scn, seed, k)
+    (b, c, bi), cv = _chosen(e)
+    cam, plane, ps = make_pairs(scn, "train", 25, seed + 100)
+    p = SurfaceParams(seg_scale=float(k))
+    fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
+    src = "odometry" if scn == "corridor" else "flowfit"
+    cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src, rng=(seed, 2, i))[0] for i, (q, f) in enumerate(zip(ps, fr))]
+    masks = [q.ground0 for q in ps]
+    ss = [score(e["wm"].classify(f.means)) for f in fr]
+    wm = summarise([image_counts((s > 0)[f.superpixels.labels], m) for f, s, m in zip(fr, ss, masks)])
+    m = rates(fr, ss, masks, b, c, bi)
+    mm = rates(fr, ss, masks, b, c, bi, mot=cues, mms=[e["mm_all"]] * 25, km=1.0)
+    te = rates(e["fte"], e["ste"], e["mte"], b, c, bi)
+    print(f"{scn} s{seed} k{k:g} beta={b:g} c={c:g} b={bi:g}: CV mrf {fmt(cv)} | seen places: world model {fmt(wm)}, mrf {fmt(m)}, "
+          f"+motion {fmt(mm)} | dev test (unseen half) mrf {fmt(te)}", flush=True)
+
+
+def cmd_views(scn, seed, k):
+    """Per test view: obstacle pixels, the share of them called ground (FPR) and of ground called
+    obstacle (1 - TPR), for the MRF with (β, c, b) by CV J; worst FPR first."""
+    e = setup(scn, seed, k)
+    (b, c, bi), _ = _chosen(e)
+    _, _, _, te = pairs(scn, seed)
+    rows = []
+    for i, (f, s_, m, q) in enumerate(zip(e["fte"], e["ste"], e["mte"], te)):
+        g = (solve_graphcut(problem(f, s_, b, c, bi)) == 1)[f.superpixels.labels]
+        rows.append((i, int((~m).sum()), (g & ~m).sum() / max((~m).sum(), 1), (~g & m).sum() / max(m.sum(), 1), -q.c_ned0[2]))
+    print(f"{scn} s{seed} k{k:g} beta={b:g} c={c:g} b={bi:g}: per view (FPR and 1 - TPR each carry 1/{len(rows)} of the mean)")
+    for r in sorted(rows, key=lambda r: -r[2]):
+        print("  view %2d  obstacle px %6d  FPR %.3f  1-TPR %.3f  height %.1f m" % r, flush=True)
+
+
 def main():
     global CACHE
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=("oracle", "calib", "bias", "wm-bias"))
+    ap.add_argument("what", choices=("oracle", "calib", "bias", "wm-bias", "seg", "bank", "cap", "seen", "views"))
     ap.add_argument("--scenario", default="landing_field_surfaces")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--seg-scale", type=float, default=70.0)
@@ -226,6 +338,16 @@ def main():
                 cmd_calib(a.scenario, seed, a.seg_scale)
             elif a.what == "bias":
                 cmd_bias(a.scenario, seed, a.seg_scale)
+            elif a.what == "seg":
+                cmd_seg(a.scenario, seed)
+            elif a.what == "bank":
+                cmd_bank(a.scenario, seed, a.seg_scale)
+            elif a.what == "cap":
+                cmd_cap(a.scenario, seed, a.seg_scale)
+            elif a.what == "seen":
+                cmd_seen(a.scenario, seed, a.seg_scale)
+            elif a.what == "views":
+                cmd_views(a.scenario, seed, a.seg_scale)
             else:
                 cmd_wm_bias(a.scenario, seed, a.seg_scale)
 
