@@ -318,10 +318,14 @@ def cmd_views(scn, seed, k):
         print("  view %2d  obstacle px %6d  FPR %.3f  1-TPR %.3f  height %.1f m" % r, flush=True)
 
 
+COMMANDS = {"oracle": cmd_oracle, "calib": cmd_calib, "bias": cmd_bias, "wm-bias": cmd_wm_bias, "seg": cmd_seg,
+            "bank": cmd_bank, "cap": cmd_cap, "seen": cmd_seen, "views": cmd_views}
+
+
 def main():
     global CACHE
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=("oracle", "calib", "bias", "wm-bias", "seg", "bank", "cap", "seen", "views"))
+    ap.add_argument("what", choices=tuple(COMMANDS))
     ap.add_argument("--scenario", default="landing_field_surfaces")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--seg-scale", type=float, default=70.0)
@@ -332,24 +336,10 @@ def main():
     cv2.setNumThreads(1)
     with threadpool_limits(1):
         for seed in a.seeds:
-            if a.what == "oracle":
-                cmd_oracle(a.scenario, seed)
-            elif a.what == "calib":
-                cmd_calib(a.scenario, seed, a.seg_scale)
-            elif a.what == "bias":
-                cmd_bias(a.scenario, seed, a.seg_scale)
-            elif a.what == "seg":
-                cmd_seg(a.scenario, seed)
-            elif a.what == "bank":
-                cmd_bank(a.scenario, seed, a.seg_scale)
-            elif a.what == "cap":
-                cmd_cap(a.scenario, seed, a.seg_scale)
-            elif a.what == "seen":
-                cmd_seen(a.scenario, seed, a.seg_scale)
-            elif a.what == "views":
-                cmd_views(a.scenario, seed, a.seg_scale)
+            if a.what in ("oracle", "seg"):  # these choose their own segmentations
+                COMMANDS[a.what](a.scenario, seed)
             else:
-                cmd_wm_bias(a.scenario, seed, a.seg_scale)
+                COMMANDS[a.what](a.scenario, seed, a.seg_scale)
 
 
 if __name__ == "__main__":
