@@ -39,7 +39,7 @@ from mav_ssl.surfaces.gaussians import GaussianSet
 from mav_ssl.surfaces.motion_model import MotionLikelihood, region_truth
 from mav_ssl.surfaces.mrf import MRFProblem, solve_graphcut
 from mav_ssl.surfaces.pipeline import SurfaceParams, describe, labelled_gaussians
-from mav_ssl.surfaces.selection import _folds, held_out_classifications, image_counts, summarise
+from mav_ssl.surfaces.selection import _fold_motion_models, _folds, held_out_classifications, image_counts, summarise
 from mav_ssl.surfaces.superpixels import relabel_compact, segment
 from mav_ssl.surfaces.world_model import WorldModel
 
@@ -59,19 +59,33 @@ def pairs(scn, seed):
     return cam, plane, tr, te
 
 
-def _bank_features(q, bank, seed, split, i):
-    """Features of a pair's frame 0 with the Gabor bank ``bank``: "pixel" (the package's), "metric"
-    (wavelengths λ·h_ref/h from a rangefinder height with 3 % noise, h_ref = 6.4 m, ≥ 2 px) or
-    "dual" (both banks, 43 features)."""
+def _bank_features(q, bank, seed, split, i, pixel):
+    """Features of a pair's frame 0 with the Gabor bank ``bank``: "metric" (wavelengths λ·h_ref/h
+    from a rangefinder height with 3 % noise, h_ref = 6.4 m, ≥ 2 px) or "dual" (the package's
+    features ``pixel`` and the metric bank's Gabor planes, 43 features)."""
     from mav_ssl.surfaces.features import pixel_features
 
     h = -q.c_ned0[2] * (1.0 + 0.03 * np.random.default_rng([seed, split, i, 7]).standard_normal())
     metric = GaborBank(wavelengths_px=tuple(max(2.0, lam * 6.4 / h) for lam in GaborBank().wavelengths_px))
     steer = (lambda b: b.steered(q.north_deg0)) if q.north_deg0 is not None else (lambda b: b)
-    if bank == "metric":
-        return pixel_features(q.image0, steer(metric))
-    fp = pixel_features(q.image0, steer(GaborBank()))
-    return np.concatenate([fp, pixel_features(q.image0, steer(metric))[..., 3:]], axis=2)
+    fm = pixel_features(q.image0, steer(metric))
+    return fm if bank == "metric" else np.concatenate([pixel, fm[..., 3:]], axis=2)
+
+
+def motion_source(scn):
+    return "odometry" if scn == "corridor" else "flowfit"
+
+
+def describe_pairs(scn, ps, cam, plane, p, seed, split, bank="pixel"):
+    """(frames, motion cues, masks) of pairs ``ps`` under SurfaceParams ``p``; ``split`` numbers the
+    RANSAC seeds (seed, split, i) as the eval does (0 train, 1 test)."""
+    fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
+    if bank != "pixel":
+        fr = [replace(f, features=F, means=region_means(F, f.superpixels.labels, f.superpixels.n)[1])
+              for i, (f, q) in enumerate(zip(fr, ps)) for F in [_bank_features(q, bank, seed, split, i, f.features)]]
+    cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, motion_source(scn), rng=(seed, split, i))[0]
+            for i, (q, f) in enumerate(zip(ps, fr))]
+    return fr, cues, [q.ground0 for q in ps]
 
 
 def frames(scn, seed, k, ds=3, bank="pixel"):
@@ -83,17 +97,7 @@ def frames(scn, seed, k, ds=3, bank="pixel"):
         return pickle.load(open(fn, "rb"))
     cam, plane, tr, te = pairs(scn, seed)
     p = SurfaceParams(seg_scale=float(k), seg_downsample=int(ds))
-    src = "odometry" if scn == "corridor" else "flowfit"
-    out = {}
-    for split, ps in (("train", tr), ("test", te)):
-        fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
-        if bank != "pixel":
-            sp = int(split == "test")
-            fr = [replace(f, features=F, means=region_means(F, f.superpixels.labels, f.superpixels.n)[1])
-                  for i, (f, q) in enumerate(zip(fr, ps)) for F in [_bank_features(q, bank, seed, sp, i)]]
-        cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src, rng=(seed, int(split == "test"), i))[0]
-                for i, (q, f) in enumerate(zip(ps, fr))]
-        out[split] = (fr, cues, [q.ground0 for q in ps])
+    out = {"train": describe_pairs(scn, tr, cam, plane, p, seed, 0, bank), "test": describe_pairs(scn, te, cam, plane, p, seed, 1, bank)}
     pickle.dump(out, open(fn, "wb"))
     return out
 
@@ -122,6 +126,11 @@ def rates(frs, ss, masks, beta, c, bias=0.0, cal=None, mot=None, mms=None, km=0.
     return summarise(cnt)
 
 
+def wm_rates(frs, ss, masks, bias=0.0):
+    """Rates of the world model alone (a region is ground where its field π λ exceeds ``bias``)."""
+    return summarise([image_counts(((s - bias) > 0)[f.superpixels.labels], m) for f, s, m in zip(frs, ss, masks)])
+
+
 def setup(scn, seed, k, ds=3, bank="pixel", R=1.0, cap=64):
     d = frames(scn, seed, k, ds, bank)
     fr, cues, masks = d["train"]
@@ -130,12 +139,7 @@ def setup(scn, seed, k, ds=3, bank="pixel", R=1.0, cap=64):
     held = held_out_classifications(fr, masks, (R,), labelled=lab, caps=(cap,))[(float(R), int(cap))]
     ss = [score(cl) for cl in held]
     folds = _folds(len(fr), 3)
-    mm_f = [None] * len(fr)
-    for j, hi in enumerate(folds):
-        rest = [i for f in folds[:j] + folds[j + 1:] for i in f]
-        mm = MotionLikelihood().fit_frames([fr[i] for i in rest], [masks[i] for i in rest], [cues[i] for i in rest])
-        for i in hi:
-            mm_f[i] = mm
+    mm_f = _fold_motion_models(fr, masks, cues, 3, None)
     mm_all = MotionLikelihood().fit_frames(fr, masks, cues)
     wm = WorldModel(merge_radius=R, max_per_label=cap).fit(GaussianSet.concat([g for g, _ in lab]), np.concatenate([l for _, l in lab]))
     ste = [score(wm.classify(f.means)) for f in fte]
@@ -206,13 +210,20 @@ def cmd_bias(scn, seed, k, biases=BIASES):
 def cmd_wm_bias(scn, seed, k):
     e = setup(scn, seed, k)
 
-    def r(frs, ss, masks, b):
-        return summarise([image_counts(((s - b) > 0)[f.superpixels.labels], m) for f, s, m in zip(frs, ss, masks)])
-
-    sc = {b: r(e["fr"], e["ss"], e["masks"], b)["J"] for b in BIASES}
+    sc = {b: wm_rates(e["fr"], e["ss"], e["masks"], b)["J"] for b in BIASES}
     b = first_best(sc)
-    print(f"{scn} s{seed} k{k:g} world model: CV J by b {sc}, chosen b={b:g}; dev test b=0 {fmt(r(e['fte'], e['ste'], e['mte'], 0.0))}, "
-          f"b={b:g} {fmt(r(e['fte'], e['ste'], e['mte'], b))}", flush=True)
+    print(f"{scn} s{seed} k{k:g} world model: CV J by b {sc}, chosen b={b:g}; dev test b=0 {fmt(wm_rates(e['fte'], e['ste'], e['mte']))}, "
+          f"b={b:g} {fmt(wm_rates(e['fte'], e['ste'], e['mte'], b))}", flush=True)
+
+
+def _oracle_rates(labels, masks):
+    """Rates of the superpixel oracle: every region given its true majority label."""
+    cnt = []
+    for lab, m in zip(labels, masks):
+        n = lab.max() + 1
+        frac = np.bincount(lab.ravel(), weights=m.ravel(), minlength=n) / np.maximum(np.bincount(lab.ravel(), minlength=n), 1)
+        cnt.append(image_counts((frac >= 0.5)[lab], m))
+    return summarise(cnt)
 
 
 def cmd_oracle(scn, seed):
@@ -228,24 +239,9 @@ def cmd_oracle(scn, seed):
     for name, fn in variants.items():
         row = []
         for split, ps in (("train", tr),) + ((("test", te),) if seed != 0 else ()):
-            cnt = []
-            for q in ps:
-                lab = relabel_compact(fn(q.image0))[0]
-                n = lab.max() + 1
-                frac = np.bincount(lab.ravel(), weights=q.ground0.ravel(), minlength=n) / np.maximum(np.bincount(lab.ravel(), minlength=n), 1)
-                cnt.append(image_counts((frac >= 0.5)[lab], q.ground0))
-            s = summarise(cnt)
+            s = _oracle_rates([relabel_compact(fn(q.image0))[0] for q in ps], [q.ground0 for q in ps])
             row.append(f"{split} TPR {s['tpr']:.3f} FPR {s['fpr']:.3f}")
         print(f"{scn} s{seed} {name:18s} oracle: " + "; ".join(row), flush=True)
-
-
-def _oracle_rates(frs, masks):
-    cnt = []
-    for f, m in zip(frs, masks):
-        lab = f.superpixels.labels
-        frac = np.bincount(lab.ravel(), weights=m.ravel(), minlength=f.superpixels.n) / np.maximum(f.superpixels.sizes, 1)
-        cnt.append(image_counts((frac >= 0.5)[lab], m))
-    return summarise(cnt)
 
 
 def _chosen(e):
@@ -257,11 +253,11 @@ def _chosen(e):
 
 def _report(name, e):
     (b, c, bi), cv = _chosen(e)
-    wm = summarise([image_counts((s > 0)[f.superpixels.labels], m) for f, s, m in zip(e["fte"], e["ste"], e["mte"])])
+    wm = wm_rates(e["fte"], e["ste"], e["mte"])
     te = rates(e["fte"], e["ste"], e["mte"], b, c, bi)
     tm = rates(e["fte"], e["ste"], e["mte"], b, c, bi, mot=e["cte"], mms=[e["mm_all"]] * 25, km=1.0)
     regions = np.mean([f.superpixels.n for f in e["fte"]])
-    print(f"{name}: {regions:.0f} regions, oracle dev test {fmt(_oracle_rates(e['fte'], e['mte']))}; beta={b:g} c={c:g} b={bi:g} "
+    print(f"{name}: {regions:.0f} regions, oracle dev test {fmt(_oracle_rates([f.superpixels.labels for f in e['fte']], e['mte']))}; beta={b:g} c={c:g} b={bi:g} "
           f"CV mrf {fmt(cv)} | dev test world model {fmt(wm)}, mrf {fmt(te)}, +motion {fmt(tm)}", flush=True)
 
 
@@ -289,13 +285,9 @@ def cmd_seen(scn, seed, k):
     e = setup(scn, seed, k)
     (b, c, bi), cv = _chosen(e)
     cam, plane, ps = make_pairs(scn, "train", 25, seed + 100)
-    p = SurfaceParams(seg_scale=float(k))
-    fr = [describe(q.image0, p, GaborBank(), q.north_deg0) for q in ps]
-    src = "odometry" if scn == "corridor" else "flowfit"
-    cues = [motion_for_pair(q, cam, plane, f.superpixels.labels, f.superpixels.n, src, rng=(seed, 2, i))[0] for i, (q, f) in enumerate(zip(ps, fr))]
-    masks = [q.ground0 for q in ps]
+    fr, cues, masks = describe_pairs(scn, ps, cam, plane, SurfaceParams(seg_scale=float(k)), seed, 2)
     ss = [score(e["wm"].classify(f.means)) for f in fr]
-    wm = summarise([image_counts((s > 0)[f.superpixels.labels], m) for f, s, m in zip(fr, ss, masks)])
+    wm = wm_rates(fr, ss, masks)
     m = rates(fr, ss, masks, b, c, bi)
     mm = rates(fr, ss, masks, b, c, bi, mot=cues, mms=[e["mm_all"]] * 25, km=1.0)
     te = rates(e["fte"], e["ste"], e["mte"], b, c, bi)

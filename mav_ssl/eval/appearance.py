@@ -302,8 +302,8 @@ def run(args) -> dict:
     nb = None                                  # AppearanceSSL's default classifier
     if plain or var_smoothing is not None:
         from ..appearance.uncertainty import TextonNaiveBayes
-        nb = TextonNaiveBayes(kind="gaussian", var_smoothing=1e-9 if var_smoothing is None else float(var_smoothing),
-                              tied_variance=not plain)
+        kw = {} if var_smoothing is None else {"var_smoothing": float(var_smoothing)}  # else the class's default
+        nb = TextonNaiveBayes(kind="gaussian", tied_variance=not plain, **kw)
     S = AppearanceSSL(D, make_regressor(args.regressor), nb, histogram_stride_px=stride if stride > 0 else None,
                       nb_decorrelate=not plain)
     n_learn = n_trained = 0
